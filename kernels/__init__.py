@@ -1,0 +1,1 @@
+"""Warp device code (``@wp.kernel`` and ``@wp.func`` only), shipped as ``warpfinger.kernels``."""

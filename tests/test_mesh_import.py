@@ -1,0 +1,132 @@
+"""Importing a mesh the project did not make: a box with a cavity meshed by gmsh."""
+
+import numpy as np
+import pytest
+
+from warpfinger.errors import MeshError
+from warpfinger.mesh import face_area_vectors, open_edge_count, save_mesh
+from warpfinger.mesher import build_mesh
+from warpfinger.scene import scene_from_dict
+
+gmsh = pytest.importorskip("gmsh")
+
+# Outer box 40 x 10 x 10 mm with a 20 x 4 x 4 mm cavity at (10..30, 3..7, 3..7) mm.
+OUTER = 40.0 * 10.0 * 10.0
+CAVITY = 20.0 * 4.0 * 4.0
+
+
+@pytest.fixture(scope="module")
+def gmsh_files(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("gmsh")
+    gmsh.initialize(["-nopopup"])
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("box_with_cavity")
+        outer = gmsh.model.occ.addBox(0, 0, 0, 40, 10, 10)
+        inner = gmsh.model.occ.addBox(10, 3, 3, 20, 4, 4)
+        gmsh.model.occ.cut([(3, outer)], [(3, inner)])
+        gmsh.model.occ.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 2.5)
+        gmsh.model.mesh.generate(3)
+        msh = folder / "box_cavity.msh"
+        gmsh.write(str(msh))
+    finally:
+        gmsh.finalize()
+    import meshio
+
+    vtu = folder / "box_cavity.vtu"
+    m = meshio.read(str(msh))
+    meshio.write(str(vtu), meshio.Mesh(m.points, [("tetra", m.cells_dict["tetra"])]))
+    return {"msh": msh, "vtu": vtu}
+
+
+def import_scene(tables, path, **geometry):
+    tables["geometry"] = {"kind": "import", "file": str(path), "unit": "mm",
+                          "pressure_faces": "inner", **geometry}
+    tables["clamp"] = {"box_mm": [-1.0, -1.0, -1.0, 5.0, 11.0, 11.0]}
+    return scene_from_dict(tables)
+
+
+@pytest.mark.parametrize("kind", ["msh", "vtu"])
+def test_gmsh_box_with_cavity(pneunet_tables, gmsh_files, kind):
+    mesh = build_mesh(import_scene(pneunet_tables, gmsh_files[kind]))
+    # Planar faces are meshed exactly: V = 40*10*10 - 20*4*4 mm^3 (float round-off only).
+    assert mesh.tet_volumes().sum() * 1e9 == pytest.approx(OUTER - CAVITY, rel=1e-9)
+    assert np.all(mesh.tet_volumes() > 0)
+    assert mesh.cavity_count == 1
+    assert mesh.cavity_volumes()[0] * 1e9 == pytest.approx(CAVITY, rel=1e-9)
+    assert open_edge_count(mesh.surface_faces) == 0 and open_edge_count(mesh.pressure_faces) == 0
+    area = face_area_vectors(mesh.points, mesh.pressure_faces)
+    # Closed cavity: sum of area vectors zero to round-off; total area 2(20*4*2 + 4*4) mm^2.
+    assert np.abs(area.sum(axis=0)).max() < 1e-12 * np.linalg.norm(area, axis=1).sum()
+    assert np.linalg.norm(area, axis=1).sum() * 1e6 == pytest.approx(2 * (80 + 80 + 16), rel=1e-9)
+    # The clamp box x <= 5 mm.
+    assert np.array_equal(mesh.fixed_nodes, np.flatnonzero(mesh.points[:, 0] <= 0.005 + 1e-12))
+    assert np.all(mesh.points[mesh.bottom_nodes, 2] == 0.0)
+
+
+def test_pressure_faces_by_box(pneunet_tables, gmsh_files):
+    scene = import_scene(pneunet_tables, gmsh_files["msh"], pressure_faces="box",
+                         pressure_box_mm=[9.0, 2.0, 2.0, 31.0, 8.0, 8.0])
+    mesh = build_mesh(scene)
+    assert mesh.cavity_count == 1
+    assert mesh.cavity_volumes()[0] * 1e9 == pytest.approx(CAVITY, rel=1e-9)
+
+
+def test_open_pressure_selection_is_refused(pneunet_tables, gmsh_files):
+    # Half the cavity: an open face set would push the body as a whole.
+    scene = import_scene(pneunet_tables, gmsh_files["msh"], pressure_faces="box",
+                         pressure_box_mm=[9.0, 2.0, 2.0, 20.0, 8.0, 8.0])
+    with pytest.raises(MeshError, match="open set of faces"):
+        build_mesh(scene)
+
+
+def test_clamp_plane(pneunet_tables, gmsh_files):
+    scene = import_scene(pneunet_tables, gmsh_files["msh"])
+    tables = scene.data
+    tables["clamp"] = {"plane_point_mm": [5.0, 0.0, 0.0], "plane_normal": [1.0, 0.0, 0.0]}
+    mesh = build_mesh(scene_from_dict(tables))
+    assert np.array_equal(mesh.fixed_nodes, np.flatnonzero(mesh.points[:, 0] <= 0.005 + 1e-12))
+
+
+def test_npz_round_trip(pneunet_tables, gmsh_files, tmp_path):
+    mesh = build_mesh(import_scene(pneunet_tables, gmsh_files["msh"]))
+    path = save_mesh(mesh, tmp_path / "m.npz")
+    tables = pneunet_tables
+    again = build_mesh(import_scene(tables, path, unit="m"))
+    assert np.array_equal(again.points, mesh.points) and np.array_equal(again.tets, mesh.tets)
+    assert np.array_equal(again.pressure_faces, mesh.pressure_faces)
+
+
+def test_missing_file_and_bad_extension(pneunet_tables, tmp_path):
+    with pytest.raises(MeshError, match="not found"):
+        build_mesh(import_scene(pneunet_tables, tmp_path / "none.msh"))
+    bad = tmp_path / "m.stl"
+    bad.write_text("solid x")
+    with pytest.raises(MeshError, match="must be .msh, .vtu or .npz"):
+        build_mesh(import_scene(pneunet_tables, bad))
+    junk = tmp_path / "junk.msh"
+    junk.write_text("not a mesh")
+    with pytest.raises(MeshError, match="cannot read mesh"):
+        build_mesh(import_scene(pneunet_tables, junk))
+
+
+def test_surface_only_mesh_is_refused(pneunet_tables, tmp_path):
+    import meshio
+
+    path = tmp_path / "tri.vtu"
+    meshio.write(str(path), meshio.Mesh(np.eye(3), [("triangle", np.array([[0, 1, 2]]))]))
+    with pytest.raises(MeshError, match="no linear tetrahedra"):
+        build_mesh(import_scene(pneunet_tables, path))
+
+
+def test_relative_path_from_scene_folder(pneunet_tables, gmsh_files, tmp_path):
+    import shutil
+
+    shutil.copy(gmsh_files["msh"], tmp_path / "finger.msh")
+    scene_file = tmp_path / "mine.toml"
+    scene = import_scene(pneunet_tables, "finger.msh")
+    scene_file.write_text(scene.to_toml())
+    from warpfinger.scene import load_scene
+
+    assert load_scene(scene_file).geometry.file == tmp_path / "finger.msh"

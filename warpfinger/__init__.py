@@ -1,0 +1,3 @@
+"""warpfinger: pneumatic soft-finger simulation in NVIDIA Warp and sensor placement for linear readouts."""
+
+__version__ = "0.1.0"

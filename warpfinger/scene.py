@@ -1,0 +1,596 @@
+"""Scene files: TOML in, frozen dataclasses in SI units out, every rule checked on load.
+
+Keys carry their unit (``length_mm``, ``pressure_kpa``, ``c10_mpa``); each dataclass
+field is the same quantity in SI with the unit dropped from its name. A scene is found
+by path or by built-in name (``pneunet``, ``cantilever``), and ``--set
+section.key=value`` overrides any key before validation. A scene that breaks a rule
+raises :class:`~warpfinger.errors.SceneError` with one message naming the key, the value
+and the rule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from importlib import resources
+import math
+from pathlib import Path
+import tomllib
+from typing import Any
+
+from warpfinger.errors import SceneError
+
+VACUUM_KPA = -101.325
+"""The lowest gauge pressure there is: absolute vacuum [kPa]."""
+
+
+# --- Field descriptions -----------------------------------------------------------------
+
+def _rule(test, text):
+    return (test, text)
+
+
+POSITIVE = _rule(lambda v: v > 0, "must be > 0")
+NONNEG = _rule(lambda v: v >= 0, "must be >= 0")
+AT_LEAST_ONE = _rule(lambda v: v >= 1, "must be >= 1")
+POISSON = _rule(lambda v: 0 <= v < 0.5, "must be in [0, 0.5)")
+FRACTION = _rule(lambda v: 0 < v <= 1, "must be in (0, 1]")
+ABOVE_VACUUM = _rule(lambda v: v >= VACUUM_KPA,
+                     f"must be >= {VACUUM_KPA} kPa (gauge pressure cannot go below vacuum)")
+
+
+def choice(*options):
+    return _rule(lambda v: v in options, "must be one of " + ", ".join(f"'{o}'" for o in options))
+
+
+def _key(key, kind=float, *, scale=1.0, rule=None, default=..., doc=""):
+    """A scene key read into a dataclass field.
+
+    Args:
+        key: The TOML key, with its unit (``length_mm``).
+        kind: float, int, bool, str, "vec3", "floats" (non-empty list) or "box".
+        scale: Factor from the key's unit to SI.
+        rule: ``(test, text)`` checked on the SI-free key value (floats are also checked finite).
+        default: Value when the key is absent; ``...`` makes the key required.
+    """
+    meta = {"key": key, "kind": kind, "scale": scale, "rule": rule, "default": default}
+    return field(metadata=meta) if default is ... else field(default=None, metadata=meta)
+
+
+_KIND_NAMES = {float: "a number", int: "an integer", bool: "true or false", str: "a string",
+               "vec3": "a list of 3 numbers", "floats": "a non-empty list of numbers",
+               "box": "a list of 6 numbers [x0, y0, z0, x1, y1, z1]"}
+
+
+def _is_number(v):
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _convert(where, kind, value, scale, rule):
+    """Check one value against its kind and rule; return it in SI."""
+    def bad(text):
+        return SceneError(f"{where} = {_show(value)}: {text}")
+
+    if kind is float:
+        if not _is_number(value):
+            raise bad(f"must be {_KIND_NAMES[float]}")
+        if not math.isfinite(value):
+            raise bad("must be a finite number")
+        if rule and not rule[0](value):
+            raise bad(rule[1])
+        return _si(value, scale)
+    if kind is int:
+        if not isinstance(value, int) or isinstance(value, bool):
+            raise bad(f"must be {_KIND_NAMES[int]}")
+        if rule and not rule[0](value):
+            raise bad(rule[1])
+        return value
+    if kind in (bool, str):
+        if not isinstance(value, kind):
+            raise bad(f"must be {_KIND_NAMES[kind]}")
+        if rule and not rule[0](value):
+            raise bad(rule[1])
+        return value
+    # Lists of numbers.
+    size = {"vec3": 3, "box": 6}.get(kind)
+    if (not isinstance(value, list) or not all(_is_number(v) for v in value)
+            or (size and len(value) != size) or not value):
+        raise bad(f"must be {_KIND_NAMES[kind]}")
+    if not all(math.isfinite(v) for v in value):
+        raise bad("must hold finite numbers only")
+    if rule and not all(rule[0](v) for v in value):
+        raise bad("every entry " + rule[1])
+    if kind == "box" and not all(value[i] < value[i + 3] for i in range(3)):
+        raise bad("each upper corner coordinate must exceed the lower one")
+    return tuple(_si(v, scale) for v in value)
+
+
+def _si(value, scale):
+    # Divide by 1000 rather than multiply by 1e-3, so that 118 mm reads as exactly 0.118 m.
+    return float(value) / round(1.0 / scale) if scale < 1.0 else float(value) * scale
+
+
+def _show(value):
+    if isinstance(value, str):
+        return repr(value)
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, dict):
+        return "{...}"
+    return str(value)
+
+
+def _read(cls, table, section, known_subtables=()):
+    """Build dataclass ``cls`` from the TOML ``table`` of ``[section]``."""
+    if not isinstance(table, dict):
+        raise SceneError(f"[{section}] must be a table, not {_show(table)}")
+    spec = {f.metadata["key"]: f for f in fields(cls) if "key" in f.metadata}
+    for key in table:
+        if key not in spec and key not in known_subtables:
+            allowed = ", ".join(sorted(spec) + sorted(known_subtables))
+            raise SceneError(f"[{section}] {key}: unknown key (allowed here: {allowed})")
+    values = {}
+    for key, f in spec.items():
+        m = f.metadata
+        if key not in table:
+            if m["default"] is ...:
+                raise SceneError(f"[{section}] {key}: missing key (required)")
+            values[f.name] = m["default"]
+            continue
+        values[f.name] = _convert(f"[{section}] {key}", m["kind"], table[key], m["scale"],
+                                  m["rule"])
+    return cls(**values)
+
+
+def _mm(value_m: float) -> float:
+    """A length [m] back in the scene's millimetres, for messages."""
+    return round(value_m * 1000.0, 9)
+
+
+def _fail(section, key, value, rule):
+    raise SceneError(f"[{section}] {key} = {_show(value)}: {rule}")
+
+
+# --- Sections ---------------------------------------------------------------------------
+
+MM = 1e-3
+MPA = 1e6
+KPA = 1e3
+
+
+@dataclass(frozen=True, kw_only=True)
+class PneuNetGeometry:
+    """The PneuNet finger of GEOMETRY.md. All lengths [m]."""
+
+    kind: str = _key("kind", str)
+    length: float = _key("length_mm", scale=MM, rule=POSITIVE, doc="L")
+    width: float = _key("width_mm", scale=MM, rule=POSITIVE, doc="W")
+    chamber_height: float = _key("chamber_height_mm", scale=MM, rule=POSITIVE, doc="B")
+    wall: float = _key("wall_mm", scale=MM, rule=POSITIVE, doc="t")
+    pathway_height: float = _key("pathway_height_mm", scale=MM, rule=POSITIVE, doc="T")
+    chambered_length: float = _key("chambered_length_mm", scale=MM, rule=POSITIVE, doc="b")
+    fixed_length: float = _key("fixed_length_mm", scale=MM, rule=POSITIVE, doc="k")
+    chamber_length: float = _key("chamber_length_mm", scale=MM, rule=POSITIVE, doc="n")
+    gap: float = _key("gap_mm", scale=MM, rule=POSITIVE, doc="d")
+    bottom: float = _key("bottom_mm", scale=MM, rule=POSITIVE, doc="h_b")
+    pathway_width: float = _key("pathway_width_mm", scale=MM, rule=POSITIVE, doc="w_c")
+    fillet: float = _key("fillet_mm", scale=MM, rule=NONNEG, default=0.0,
+                         doc="a (not modelled by the grid mesher)")
+
+    @property
+    def height(self) -> float:
+        """Total height H = h_b + B [m]."""
+        return self.bottom + self.chamber_height
+
+    def check(self, s="geometry"):
+        from warpfinger.geometry import chamber_count
+
+        if self.chamber_length > self.chambered_length:
+            _fail(s, "chamber_length_mm", _mm(self.chamber_length),
+                  f"chambers do not fit: must be <= chambered_length_mm "
+                  f"({_mm(self.chambered_length)})")
+        if self.fixed_length + self.chambered_length > self.length + 1e-12:
+            _fail(s, "chambered_length_mm", _mm(self.chambered_length),
+                  f"fixed_length_mm + chambered_length_mm must be <= length_mm "
+                  f"({_mm(self.length)})")
+        if 2 * self.wall >= min(self.chamber_length, self.width):
+            _fail(s, "wall_mm", _mm(self.wall), "walls leave no cavity: 2 * wall_mm must be < "
+                  f"chamber_length_mm ({_mm(self.chamber_length)}) and width_mm "
+                  f"({_mm(self.width)})")
+        if self.pathway_height + self.wall >= self.chamber_height:
+            _fail(s, "pathway_height_mm", _mm(self.pathway_height),
+                  "walls leave no gap above the pathway: pathway_height_mm + wall_mm must be "
+                  f"< chamber_height_mm ({_mm(self.chamber_height)})")
+        if self.pathway_width > self.width - 2 * self.wall + 1e-12:
+            _fail(s, "pathway_width_mm", _mm(self.pathway_width),
+                  "the pathway is wider than the chamber interior: must be <= width_mm - "
+                  f"2 * wall_mm ({_mm(self.width - 2 * self.wall)})")
+        assert chamber_count(self.chambered_length, self.chamber_length, self.gap) >= 1
+
+
+@dataclass(frozen=True, kw_only=True)
+class BoxGeometry:
+    """A plain box beam ``[0, L] x [0, W] x [0, H]``. All lengths [m]."""
+
+    kind: str = _key("kind", str)
+    length: float = _key("length_mm", scale=MM, rule=POSITIVE)
+    width: float = _key("width_mm", scale=MM, rule=POSITIVE)
+    height: float = _key("height_mm", scale=MM, rule=POSITIVE)
+
+    def check(self, s="geometry"):
+        pass
+
+
+@dataclass(frozen=True, kw_only=True)
+class ImportGeometry:
+    """A user's tetrahedral mesh (``.msh``, ``.vtu``, ``.npz``) in the finger frame."""
+
+    kind: str = _key("kind", str)
+    file: Path = _key("file", str)
+    """Mesh file; a relative path is taken from the scene file's folder."""
+    unit: str = _key("unit", str, rule=choice("m", "mm"))
+    """Length unit of the coordinates in the file."""
+    pressure_faces: str = _key("pressure_faces", str, rule=choice("inner", "box", "none"))
+    """``inner``: every enclosed inner surface is a cavity; ``box``: boundary faces with
+    all three nodes in ``pressure_box_mm``; ``none``: no pressure."""
+    pressure_box: tuple | None = _key("pressure_box_mm", "box", scale=MM, default=None)
+
+    def check(self, s="geometry"):
+        if self.pressure_faces == "box" and self.pressure_box is None:
+            raise SceneError(f"[{s}] pressure_box_mm: missing key "
+                             "(required when pressure_faces = 'box')")
+
+
+GEOMETRY_KINDS = {"pneunet": PneuNetGeometry, "box": BoxGeometry, "import": ImportGeometry}
+
+
+@dataclass(frozen=True, kw_only=True)
+class MeshConfig:
+    """Mesher settings."""
+
+    max_size: float = _key("max_size_mm", scale=MM, rule=POSITIVE)
+    """Largest grid spacing [m]."""
+    min_layers: int = _key("min_layers", int, rule=AT_LEAST_ONE, default=2)
+    """Least number of elements through any wall."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class MaterialConfig:
+    """Compressible Yeoh material; neo-Hookean when ``c20 = c30 = 0``."""
+
+    c10: float = _key("c10_mpa", scale=MPA, rule=POSITIVE)
+    """Yeoh C10 [Pa]; initial shear modulus mu0 = 2 C10."""
+    c20: float = _key("c20_mpa", scale=MPA)
+    """Yeoh C20 [Pa]."""
+    c30: float = _key("c30_mpa", scale=MPA)
+    """Yeoh C30 [Pa]."""
+    density: float = _key("density_kg_m3", rule=POSITIVE)
+    """Mass density [kg/m^3]."""
+    poisson_ratio: float | None = _key("poisson_ratio", rule=POISSON, default=None)
+    """Small-strain Poisson ratio nu; sets the bulk modulus K = 2 mu0 (1 + nu) / (3 (1 - 2 nu))."""
+    bulk_modulus: float | None = _key("bulk_modulus_mpa", scale=MPA, rule=POSITIVE, default=None)
+    """Bulk modulus K [Pa], instead of ``poisson_ratio``."""
+
+    @property
+    def mu(self) -> float:
+        """Initial shear modulus mu0 = 2 C10 [Pa]."""
+        return 2.0 * self.c10
+
+    @property
+    def bulk(self) -> float:
+        """Bulk modulus K [Pa] of the volumetric term."""
+        if self.bulk_modulus is not None:
+            return self.bulk_modulus
+        nu = self.poisson_ratio
+        return 2.0 * self.mu * (1.0 + nu) / (3.0 * (1.0 - 2.0 * nu))
+
+    def check(self, s="material"):
+        if (self.poisson_ratio is None) == (self.bulk_modulus is None):
+            raise SceneError(f"[{s}] poisson_ratio / bulk_modulus_mpa: give exactly one of them")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClampConfig:
+    """Fixed nodes: ``x <= length``, or inside a box, or on one side of a plane."""
+
+    length: float | None = _key("length_mm", scale=MM, rule=POSITIVE, default=None)
+    """Clamp every node with x <= length [m]."""
+    box: tuple | None = _key("box_mm", "box", scale=MM, default=None)
+    """Clamp every node inside this box [m]."""
+    plane_point: tuple | None = _key("plane_point_mm", "vec3", scale=MM, default=None)
+    """A point of the clamp plane [m]; nodes with (x - point) . normal <= 0 are clamped."""
+    plane_normal: tuple | None = _key("plane_normal", "vec3", default=None)
+    """Normal of the clamp plane, pointing away from the clamped side."""
+
+    def check(self, s="clamp"):
+        forms = [self.length is not None, self.box is not None,
+                 self.plane_point is not None or self.plane_normal is not None]
+        if sum(forms) != 1:
+            raise SceneError(f"[{s}] give exactly one of length_mm, box_mm, or "
+                             "plane_point_mm with plane_normal")
+        if forms[2] and (self.plane_point is None or self.plane_normal is None):
+            raise SceneError(f"[{s}] plane_point_mm and plane_normal go together")
+        if forms[2] and math.hypot(*self.plane_normal) == 0:
+            _fail(s, "plane_normal", list(self.plane_normal), "must not be the zero vector")
+
+
+@dataclass(frozen=True, kw_only=True)
+class GravityConfig:
+    acceleration: tuple = _key("acceleration_m_s2", "vec3")
+    """Gravitational acceleration [m/s^2], finger frame (x toward the tip)."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RandomScheduleConfig:
+    """Seeded random multi-step schedule (the held-out one)."""
+
+    seed: int = _key("seed", int)
+    duration: float = _key("duration_s", rule=POSITIVE)
+    """Length of the schedule [s]."""
+    step_min: float = _key("step_min_s", rule=POSITIVE)
+    """Shortest time between steps [s]."""
+    step_max: float = _key("step_max_s", rule=POSITIVE)
+    """Longest time between steps [s]."""
+    level_min: float = _key("level_min_kpa", scale=KPA, rule=ABOVE_VACUUM)
+    """Lowest level [Pa]."""
+    level_max: float = _key("level_max_kpa", scale=KPA, rule=ABOVE_VACUUM)
+    """Highest level [Pa]."""
+    ramp: float = _key("ramp_s", rule=POSITIVE)
+    """Ramp time to each new level [s]."""
+
+    def check(self, s="pressure.random"):
+        if self.step_min > self.step_max:
+            _fail(s, "step_min_s", self.step_min, f"must be <= step_max_s ({self.step_max})")
+        if self.level_min > self.level_max:
+            _fail(s, "level_min_kpa", round(self.level_min / KPA, 9),
+                  f"must be <= level_max_kpa ({round(self.level_max / KPA, 9)})")
+        if self.ramp > self.step_min:
+            _fail(s, "ramp_s", self.ramp, f"must be <= step_min_s ({self.step_min})")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PressureConfig:
+    """Chamber pressure (gauge) and its schedules; one pressure drives every cavity."""
+
+    levels: tuple = _key("levels_kpa", "floats", scale=KPA, rule=ABOVE_VACUUM)
+    """Hold levels of the pressurise / hold / release cases [Pa]."""
+    ramp: float = _key("ramp_s", rule=POSITIVE)
+    """Pressurise ramp time [s]."""
+    hold: float = _key("hold_s", rule=NONNEG)
+    """Hold time [s]."""
+    release: float = _key("release_s", rule=POSITIVE)
+    """Release ramp time [s]."""
+    steps: tuple | None = _key("steps_kpa", "floats", scale=KPA, rule=ABOVE_VACUUM, default=None)
+    """Levels of the step-sequence schedule [Pa]."""
+    step: float | None = _key("step_s", rule=POSITIVE, default=None)
+    """Time on each level of the step sequence [s]."""
+    table_csv: str | None = _key("table_csv", str, default=None)
+    """Piecewise-linear schedule: CSV of time_s, pressure_kpa (relative to the scene file)."""
+    random: RandomScheduleConfig | None = None
+
+    def check(self, s="pressure"):
+        if (self.steps is None) != (self.step is None):
+            raise SceneError(f"[{s}] steps_kpa and step_s go together")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SensorsConfig:
+    candidate_count: int = _key("candidate_count", int, rule=AT_LEAST_ONE)
+    """Number N of candidate sites on the bottom centre line."""
+    near_tip: bool = _key("near_tip", bool, default=False)
+    """Also offer the sites beyond the paper's point 5."""
+    length: float = _key("length_mm", scale=MM, rule=POSITIVE)
+    """Length of bend and strain sensors [m]."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class SolverConfig:
+    kind: str = _key("kind", str, rule=choice("explicit", "xpbd"))
+    device: str = _key("device", str, default="cpu")
+    """Warp device: ``cpu`` or ``cuda:N``."""
+    volumetric: str = _key("volumetric", str, rule=choice("nodal", "element"), default="nodal")
+    """``nodal``: locking-free nodal-averaged volume; ``element``: per-tet volume term."""
+    cfl_safety: float = _key("cfl_safety", rule=FRACTION, default=0.5)
+    """Fraction of the estimated stable time step that is used."""
+    damping: float = _key("damping_per_s", rule=NONNEG, default=0.0)
+    """Mass-proportional damping rate alpha [1/s] (force -alpha m v)."""
+    settle: float = _key("settle_s", rule=NONNEG, default=0.5)
+    """Settling time under gravity at zero pressure before each run [s]."""
+    quasi_static: bool = _key("quasi_static", bool, default=False)
+    """Relax to equilibrium at each output frame instead of integrating inertia."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutputConfig:
+    frame_rate: float = _key("frame_rate_hz", rule=POSITIVE)
+    """Output frames per simulated second [Hz]."""
+    bottom_line_spacing: float = _key("bottom_line_spacing_mm", scale=MM, rule=POSITIVE,
+                                      default=1.0)
+    """Spacing of the stored bottom centre line samples [m]."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scene:
+    """A validated scene, all quantities SI."""
+
+    name: str
+    path: Path | None
+    geometry: PneuNetGeometry | BoxGeometry | ImportGeometry
+    mesh: MeshConfig
+    material: MaterialConfig
+    clamp: ClampConfig
+    gravity: GravityConfig
+    pressure: PressureConfig | None
+    sensors: SensorsConfig
+    solver: SolverConfig
+    output: OutputConfig
+    data: dict = field(repr=False, compare=False)
+    """The resolved TOML tables (after overrides), for saving with results."""
+
+    def to_toml(self) -> str:
+        """The resolved scene as TOML text."""
+        return dump_toml(self.data)
+
+
+SECTIONS = ("geometry", "mesh", "material", "clamp", "gravity", "pressure", "sensors",
+            "solver", "output")
+OPTIONAL_SECTIONS = ("pressure",)
+
+
+# --- Loading ----------------------------------------------------------------------------
+
+def builtin_scenes() -> list[str]:
+    """Names of the scenes shipped with warpfinger."""
+    root = resources.files("warpfinger.scenes")
+    return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
+
+
+def find_scene(name_or_path: str | Path) -> tuple[str, Path | None, str]:
+    """Locate a scene by path or built-in name; return (name, path, text)."""
+    path = Path(name_or_path)
+    if path.is_file():
+        try:
+            return path.stem, path.resolve(), path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            raise SceneError(f"cannot read scene '{path}': {exc}") from None
+    stem = path.name[:-5] if path.name.endswith(".toml") else path.name
+    if stem in builtin_scenes() and path.parent == Path("."):
+        res = resources.files("warpfinger.scenes") / f"{stem}.toml"
+        return stem, Path(str(res)), res.read_text(encoding="utf-8")
+    raise SceneError(f"scene '{name_or_path}' not found: not a file, and not a built-in scene "
+                     f"({', '.join(builtin_scenes())})")
+
+
+def load_scene(name_or_path: str | Path, overrides: list[str] | tuple = ()) -> Scene:
+    """Load, override and validate a scene.
+
+    Args:
+        name_or_path: A TOML file, or a built-in scene name.
+        overrides: ``section.key=value`` strings; the value is read as TOML, or as a bare
+            string when it is not valid TOML.
+    """
+    name, path, text = find_scene(name_or_path)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SceneError(f"scene '{name_or_path}' is not valid TOML: {exc}") from None
+    for item in overrides:
+        apply_override(data, item)
+    return scene_from_dict(data, name=name, path=path)
+
+
+def apply_override(data: dict, item: str) -> None:
+    """Set ``section.key=value`` in the scene tables ``data`` (in place)."""
+    dotted, sep, raw = item.partition("=")
+    parts = dotted.strip().split(".")
+    if not sep or len(parts) < 2 or not all(parts):
+        raise SceneError(f"--set {item!r}: expected section.key=value")
+    try:
+        value = tomllib.loads(f"v = {raw.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw.strip()
+    table = data
+    for part in parts[:-1]:
+        table = table.setdefault(part, {})
+        if not isinstance(table, dict):
+            raise SceneError(f"--set {item!r}: '{part}' is not a table")
+    table[parts[-1]] = value
+
+
+def scene_from_dict(data: dict, *, name: str = "scene", path: Path | None = None) -> Scene:
+    """Validate scene tables (as from ``tomllib``) into a :class:`Scene`."""
+    for key in data:
+        if key not in SECTIONS:
+            raise SceneError(f"[{key}]: unknown section (allowed: {', '.join(SECTIONS)})")
+    for key in SECTIONS:
+        if key not in data and key not in OPTIONAL_SECTIONS:
+            raise SceneError(f"[{key}]: missing section (required)")
+    geo_table = data["geometry"]
+    kind = geo_table.get("kind") if isinstance(geo_table, dict) else None
+    if kind not in GEOMETRY_KINDS:
+        raise SceneError(f"[geometry] kind = {_show(kind)}: must be one of "
+                         + ", ".join(f"'{k}'" for k in GEOMETRY_KINDS))
+    geometry = _read(GEOMETRY_KINDS[kind], geo_table, "geometry")
+    if kind == "import":
+        file = Path(geometry.file)
+        if not file.is_absolute() and path is not None:
+            file = path.parent / file
+        geometry = _replace(geometry, file=file)
+    parts = {
+        "geometry": geometry,
+        "mesh": _read(MeshConfig, data["mesh"], "mesh"),
+        "material": _read(MaterialConfig, data["material"], "material"),
+        "clamp": _read(ClampConfig, data["clamp"], "clamp"),
+        "gravity": _read(GravityConfig, data["gravity"], "gravity"),
+        "sensors": _read(SensorsConfig, data["sensors"], "sensors"),
+        "solver": _read(SolverConfig, data["solver"], "solver"),
+        "output": _read(OutputConfig, data["output"], "output"),
+        "pressure": _read_pressure(data.get("pressure")),
+    }
+    for key, value in parts.items():
+        if hasattr(value, "check"):
+            value.check()
+    _check_across(parts)
+    return Scene(name=name, path=path, data=data, **parts)
+
+
+def _read_pressure(table):
+    if table is None:
+        return None
+    pressure = _read(PressureConfig, table, "pressure", known_subtables=("random",))
+    if "random" in table:
+        random = _read(RandomScheduleConfig, table["random"], "pressure.random")
+        random.check()
+        pressure = _replace(pressure, random=random)
+    return pressure
+
+
+def _replace(obj, **changes):
+    from dataclasses import replace
+
+    return replace(obj, **changes)
+
+
+def _check_across(p):
+    geo, clamp, sensors = p["geometry"], p["clamp"], p["sensors"]
+    length = getattr(geo, "length", None)
+    if clamp.length is not None:
+        if length is None:
+            raise SceneError("[clamp] length_mm: an imported mesh needs box_mm or a plane")
+        if clamp.length >= length:
+            _fail("clamp", "length_mm", _mm(clamp.length),
+                  f"the clamp must be shorter than the finger (length_mm {_mm(length)})")
+        if sensors.length >= length - clamp.length:
+            _fail("sensors", "length_mm", _mm(sensors.length),
+                  f"must be shorter than the free length ({_mm(length - clamp.length)} mm)")
+    if isinstance(geo, BoxGeometry) and p["pressure"] is not None:
+        raise SceneError("[pressure]: a box beam has no cavity to pressurise")
+
+
+# --- Writing ----------------------------------------------------------------------------
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v) if math.isfinite(v) else ("nan" if v != v else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
+    """Write nested tables of scalars and lists as TOML text."""
+    lines, subtables = [], []
+    for key, value in data.items():
+        if isinstance(value, dict):
+            subtables.append((key, value))
+        else:
+            lines.append(f"{key} = {_toml_value(value)}")
+    out = "\n".join(lines)
+    for key, value in subtables:
+        name = f"{prefix}.{key}" if prefix else key
+        body = dump_toml(value, name)
+        out += ("\n\n" if out else "") + f"[{name}]" + ("\n" + body if body else "")
+    return out + ("\n" if not prefix else "")
