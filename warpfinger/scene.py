@@ -506,7 +506,7 @@ def scene_from_dict(data: dict, *, name: str = "scene", path: Path | None = None
             raise SceneError(f"[{key}]: missing section (required)")
     geo_table = data["geometry"]
     kind = geo_table.get("kind") if isinstance(geo_table, dict) else None
-    if kind not in GEOMETRY_KINDS:
+    if not isinstance(kind, str) or kind not in GEOMETRY_KINDS:
         raise SceneError(f"[geometry] kind = {_show(kind)}: must be one of "
                          + ", ".join(f"'{k}'" for k in GEOMETRY_KINDS))
     geometry = _read(GEOMETRY_KINDS[kind], geo_table, "geometry")
