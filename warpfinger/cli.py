@@ -7,6 +7,7 @@ printed as one line on stderr and the command exits with status 2.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 
@@ -14,7 +15,7 @@ from warpfinger import __version__
 from warpfinger.errors import WarpfingerError
 
 
-def _scene_args(p: argparse.ArgumentParser) -> None:
+def scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", help="scene file, or a built-in scene name (pneunet, cantilever)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE",
@@ -29,17 +30,27 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--version", action="version", version=f"warpfinger {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    _register_mesh(sub)
 
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).register(sub)
+    return parser
+
+
+# Sub-commands that live in their own modules; each has ``register(subparsers)``.
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
+def _register_mesh(sub) -> None:
     mesh = sub.add_parser("mesh", help="mesh a scene's finger and print a summary",
                           formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    _scene_args(mesh)
+    scene_args(mesh)
     mesh.add_argument("--max-size-mm", type=float, default=None, metavar="H",
                       help="largest grid spacing [mm] (default: the scene's mesh.max_size_mm)")
     mesh.add_argument("--out", default=None, metavar="FILE",
                       help="write the mesh to FILE.npz (warpfinger arrays) or FILE.vtu (ParaView)")
     mesh.add_argument("--json", action="store_true", help="print the summary as JSON")
     mesh.set_defaults(run=cmd_mesh)
-    return parser
 
 
 def cmd_mesh(args) -> int:
