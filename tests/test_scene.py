@@ -258,3 +258,20 @@ def test_override_into_a_scalar():
     tables = builtin_tables("pneunet")
     with pytest.raises(SceneError, match="not a table"):
         apply_override(tables, "mesh.max_size_mm.x=1")
+
+
+def test_tip_load_scene():
+    s = load_scene("cantilever")
+    assert s.tip_load.levels == (5e-6, 1e-5, 2e-5) and s.tip_load.direction == (0.0, 0.0, -1.0)
+    assert s.tip_load.random.level_min == -2e-5 and s.pressure is None
+
+
+def test_tip_load_rules(cantilever_tables, pneunet_tables):
+    cantilever_tables["tip_load"]["direction"] = [0.0, 0.0, 0.0]
+    expect_error(cantilever_tables, "[tip_load] direction", "zero vector")
+    cantilever_tables["tip_load"]["direction"] = [0.0, 0.0, 1.0]
+    cantilever_tables["tip_load"]["random"]["level_min_n"] = 1.0
+    expect_error(cantilever_tables, "[tip_load.random] level_min_n = 1.0", "<= level_max_n")
+    cantilever_tables["tip_load"]["random"]["level_min_n"] = -1.0
+    pneunet_tables["tip_load"] = cantilever_tables["tip_load"]
+    expect_error(pneunet_tables, "not both")

@@ -141,6 +141,13 @@ def _read(cls, table, section, known_subtables=()):
     return cls(**values)
 
 
+def _raw(obj, name):
+    """(key, value in the key's unit) of dataclass field ``name``, for messages."""
+    f = next(f for f in fields(obj) if f.name == name)
+    value = getattr(obj, name)
+    return f.metadata["key"], round(value / f.metadata["scale"], 9)
+
+
 def _mm(value_m: float) -> float:
     """A length [m] back in the scene's millimetres, for messages."""
     return round(value_m * 1000.0, 9)
@@ -341,10 +348,20 @@ class RandomScheduleConfig:
         if self.step_min > self.step_max:
             _fail(s, "step_min_s", self.step_min, f"must be <= step_max_s ({self.step_max})")
         if self.level_min > self.level_max:
-            _fail(s, "level_min_kpa", round(self.level_min / KPA, 9),
-                  f"must be <= level_max_kpa ({round(self.level_max / KPA, 9)})")
+            lo, hi = _raw(self, "level_min"), _raw(self, "level_max")
+            _fail(s, lo[0], lo[1], f"must be <= {hi[0]} ({hi[1]})")
         if self.ramp > self.step_min:
             _fail(s, "ramp_s", self.ramp, f"must be <= step_min_s ({self.step_min})")
+
+
+@dataclass(frozen=True, kw_only=True)
+class RandomForceConfig(RandomScheduleConfig):
+    """Seeded random multi-step schedule of a force."""
+
+    level_min: float = _key("level_min_n")
+    """Lowest level [N]."""
+    level_max: float = _key("level_max_n")
+    """Highest level [N]."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -370,6 +387,28 @@ class PressureConfig:
     def check(self, s="pressure"):
         if (self.steps is None) != (self.step is None):
             raise SceneError(f"[{s}] steps_kpa and step_s go together")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TipLoadConfig(PressureConfig):
+    """A force on the tip face (x = L), spread over its nodes by area, with the same
+    schedules as the pressure."""
+
+    levels: tuple = _key("levels_n", "floats")
+    """Hold levels of the load / hold / unload cases [N]."""
+    steps: tuple | None = _key("steps_n", "floats", default=None)
+    """Levels of the step-sequence schedule [N]."""
+    table_csv: str | None = _key("table_csv", str, default=None)
+    """Piecewise-linear schedule: CSV of time_s, force_n (relative to the scene file)."""
+    direction: tuple = _key("direction", "vec3")
+    """Direction of the force (normalised on load), finger frame."""
+    random: RandomForceConfig | None = None
+
+    def check(self, s="tip_load"):
+        super().check(s)
+        norm = math.sqrt(sum(v * v for v in self.direction))
+        if norm == 0:
+            _fail(s, "direction", list(self.direction), "must not be the zero vector")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -420,6 +459,7 @@ class Scene:
     clamp: ClampConfig
     gravity: GravityConfig
     pressure: PressureConfig | None
+    tip_load: TipLoadConfig | None
     sensors: SensorsConfig
     solver: SolverConfig
     output: OutputConfig
@@ -431,9 +471,9 @@ class Scene:
         return dump_toml(self.data)
 
 
-SECTIONS = ("geometry", "mesh", "material", "clamp", "gravity", "pressure", "sensors",
-            "solver", "output")
-OPTIONAL_SECTIONS = ("pressure",)
+SECTIONS = ("geometry", "mesh", "material", "clamp", "gravity", "pressure", "tip_load",
+            "sensors", "solver", "output")
+OPTIONAL_SECTIONS = ("pressure", "tip_load")
 
 
 # --- Loading ----------------------------------------------------------------------------
@@ -524,7 +564,10 @@ def scene_from_dict(data: dict, *, name: str = "scene", path: Path | None = None
         "sensors": _read(SensorsConfig, data["sensors"], "sensors"),
         "solver": _read(SolverConfig, data["solver"], "solver"),
         "output": _read(OutputConfig, data["output"], "output"),
-        "pressure": _read_pressure(data.get("pressure")),
+        "pressure": _read_load(data.get("pressure"), "pressure", PressureConfig,
+                               RandomScheduleConfig),
+        "tip_load": _read_load(data.get("tip_load"), "tip_load", TipLoadConfig,
+                               RandomForceConfig),
     }
     for key, value in parts.items():
         if hasattr(value, "check"):
@@ -533,15 +576,15 @@ def scene_from_dict(data: dict, *, name: str = "scene", path: Path | None = None
     return Scene(name=name, path=path, data=data, **parts)
 
 
-def _read_pressure(table):
+def _read_load(table, section, cls, random_cls):
     if table is None:
         return None
-    pressure = _read(PressureConfig, table, "pressure", known_subtables=("random",))
+    load = _read(cls, table, section, known_subtables=("random",))
     if "random" in table:
-        random = _read(RandomScheduleConfig, table["random"], "pressure.random")
-        random.check()
-        pressure = _replace(pressure, random=random)
-    return pressure
+        random = _read(random_cls, table["random"], f"{section}.random")
+        random.check(f"{section}.random")
+        load = _replace(load, random=random)
+    return load
 
 
 def _replace(obj, **changes):
@@ -564,6 +607,8 @@ def _check_across(p):
                   f"must be shorter than the free length ({_mm(length - clamp.length)} mm)")
     if isinstance(geo, BoxGeometry) and p["pressure"] is not None:
         raise SceneError("[pressure]: a box beam has no cavity to pressurise")
+    if p["pressure"] is not None and p["tip_load"] is not None:
+        raise SceneError("[pressure] and [tip_load]: a scene is driven by one of them, not both")
 
 
 # --- Writing ----------------------------------------------------------------------------
