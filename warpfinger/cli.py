@@ -38,7 +38,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # Sub-commands that live in their own modules; each has ``register(subparsers)``.
-COMMAND_MODULES: tuple[str, ...] = ()
+COMMAND_MODULES: tuple[str, ...] = (
+    "warpfinger.cli_simulate",
+    "warpfinger.cli_export",
+    "warpfinger.cli_sweep",
+)
 
 
 def _register_mesh(sub) -> None:

@@ -183,3 +183,114 @@ def uniaxial_nominal_stress_compressible(
     if lam_arr.ndim == 0:
         return float(P11), float(lt)
     return P11, lt
+
+
+# --- Stress of a deformation gradient, vectorised over (..., 3, 3) ------------------------
+# Post-processing (ParaView export, summaries) evaluates these on every element of every
+# frame, so they take stacks of F; they are the float64 twins of warpfinger.kernels.material.
+
+
+def _yeoh_w1(F: np.ndarray, c10: float, c20: float, c30: float):
+    """(J, I1, W1 = dW_dev/dI1b, J^(-2/3)) for a stack of F; NaN where J <= 0."""
+    J = np.linalg.det(F)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        Jm = np.where(J > 0.0, np.abs(J) ** (-2.0 / 3.0), np.nan)
+    I1 = np.einsum("...ij,...ij->...", F, F)
+    a = Jm * I1 - 3.0
+    return J, I1, c10 + a * (2.0 * c20 + 3.0 * c30 * a), Jm
+
+
+def yeoh_energy_density(F, c10: float, c20: float, c30: float, K: float):
+    """Split Yeoh energy density W(F) = sum_i C_i0 (I1b - 3)^i + (K/2)(J - 1)^2.
+
+    Args:
+        F: Deformation gradients [-], shape (..., 3, 3).
+        c10: Yeoh coefficient C10 [Pa].
+        c20: Yeoh coefficient C20 [Pa].
+        c30: Yeoh coefficient C30 [Pa].
+        K: Bulk modulus [Pa].
+
+    Returns:
+        W [Pa] (J/m^3 of reference volume), shape (...); NaN where det F <= 0.
+    """
+    F = np.asarray(F, dtype=np.float64)
+    J, I1, _, Jm = _yeoh_w1(F, c10, c20, c30)
+    a = Jm * I1 - 3.0
+    return a * (c10 + a * (c20 + a * c30)) + 0.5 * K * (J - 1.0) ** 2
+
+
+def yeoh_pk1(F, c10: float, c20: float, c30: float, K: float):
+    """First Piola-Kirchhoff stress P = dW/dF of :func:`yeoh_energy_density`.
+
+    P = 2 W1 J^(-2/3) (F - (I1/3) F^-T) + K (J - 1) J F^-T, W1 = C10 + 2 C20 a + 3 C30 a^2,
+    a = J^(-2/3) I1 - 3 (the derivation is in ``warpfinger.kernels.material``).
+
+    Args:
+        F: Deformation gradients [-], shape (..., 3, 3).
+        c10, c20, c30: Yeoh coefficients [Pa].
+        K: Bulk modulus [Pa].
+
+    Returns:
+        P [Pa] (force per reference area), shape (..., 3, 3); NaN where det F <= 0.
+    """
+    F = np.asarray(F, dtype=np.float64)
+    J, I1, W1, Jm = _yeoh_w1(F, c10, c20, c30)
+    F_invT = np.swapaxes(np.linalg.inv(F), -1, -2)
+    s = (2.0 * W1 * Jm)[..., None, None]
+    return s * (F - (I1 / 3.0)[..., None, None] * F_invT) \
+        + (K * (J - 1.0) * J)[..., None, None] * F_invT
+
+
+def yeoh_cauchy(F, c10: float, c20: float, c30: float, K: float):
+    """Cauchy (true) stress sigma = P F^T / J of the split Yeoh material.
+
+    With B = F F^T, P_dev F^T = 2 W1 J^(-2/3) (B - (I1/3) I) and cof(F) F^T = J I, so
+
+        sigma = 2 W1 J^(-5/3) (B - (I1/3) I) + K (J - 1) I,
+
+    which needs no inverse: the first term is the deviator, the second the mean stress.
+
+    Args:
+        F: Deformation gradients [-], shape (..., 3, 3).
+        c10, c20, c30: Yeoh coefficients [Pa].
+        K: Bulk modulus [Pa].
+
+    Returns:
+        sigma [Pa] (force per current area), symmetric, shape (..., 3, 3); NaN where
+        det F <= 0.
+    """
+    F = np.asarray(F, dtype=np.float64)
+    J, I1, W1, Jm = _yeoh_w1(F, c10, c20, c30)
+    B = F @ np.swapaxes(F, -1, -2)
+    eye = np.eye(3)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = 2.0 * W1 * Jm / J
+    return s[..., None, None] * (B - (I1 / 3.0)[..., None, None] * eye) \
+        + (K * (J - 1.0))[..., None, None] * eye
+
+
+def von_mises(sigma):
+    """Von Mises equivalent stress sqrt(3/2 s:s), s = sigma - tr(sigma)/3 I.
+
+    Args:
+        sigma: Symmetric stresses [Pa], shape (..., 3, 3).
+
+    Returns:
+        sigma_vM [Pa], shape (...); 0 for any hydrostatic stress.
+    """
+    sigma = np.asarray(sigma, dtype=np.float64)
+    mean = np.trace(sigma, axis1=-2, axis2=-1) / 3.0
+    s = sigma - mean[..., None, None] * np.eye(3)
+    return np.sqrt(1.5 * np.einsum("...ij,...ij->...", s, s))
+
+
+def principal_stretches(F):
+    """Principal stretches, the singular values of F (square roots of eig(F^T F)).
+
+    Args:
+        F: Deformation gradients [-], shape (..., 3, 3).
+
+    Returns:
+        lambda_1 >= lambda_2 >= lambda_3 [-], shape (..., 3).
+    """
+    return np.linalg.svd(np.asarray(F, dtype=np.float64), compute_uv=False)

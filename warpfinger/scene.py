@@ -379,7 +379,9 @@ class PressureConfig:
     steps: tuple | None = _key("steps_kpa", "floats", scale=KPA, rule=ABOVE_VACUUM, default=None)
     """Levels of the step-sequence schedule [Pa]."""
     step: float | None = _key("step_s", rule=POSITIVE, default=None)
-    """Time on each level of the step sequence [s]."""
+    """Time on each level of the step sequence, its ramp included [s]."""
+    step_ramp: float = _key("step_ramp_s", rule=POSITIVE, default=0.1)
+    """Ramp time to each level of the step sequence [s]."""
     table_csv: str | None = _key("table_csv", str, default=None)
     """Piecewise-linear schedule: CSV of time_s, pressure_kpa (relative to the scene file)."""
     random: RandomScheduleConfig | None = None

@@ -1,0 +1,89 @@
+"""Material points read every frame: the tip, the paper's points, the bottom centre line.
+
+All lie on the bottom centre line of the rest body (y at mid-width, z at the bottom
+face), in the finger frame of GEOMETRY.md: x from the clamped end (0) to the tip (L).
+Each point is located once in the rest mesh (element and barycentric weights), so it is
+read at any frame as a weighted sum of four node positions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+PAPER_POINT_COUNT = 6
+"""Paper points 1-6: 1 at the clamp edge, 2-5 the sensors, 6 the tip."""
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class Probes:
+    """Located material points of one mesh.
+
+    Attributes:
+        length: Finger length L [m] (largest rest x).
+        clamp_length: Clamped length k [m]; the free length is L - k.
+        tip: Rest position of the tip marker (L, W/2, 0) [m], shape (3,).
+        paper_points: Rest positions of points 1-6, x_j = k + (j - 1)(L - k)/5 [m], (6, 3).
+        line_s: Rest x of the bottom-line samples [m], shape (M,).
+        line: Rest positions of the bottom-line samples [m], shape (M, 3).
+    """
+
+    length: float
+    clamp_length: float
+    tip: np.ndarray
+    paper_points: np.ndarray
+    line_s: np.ndarray
+    line: np.ndarray
+    elems: np.ndarray
+    weights: np.ndarray
+    tets: np.ndarray
+
+    def read(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(tip (3,), paper points (6, 3), bottom line (M, 3)) at node ``positions`` (V, 3)."""
+        at = np.einsum("nik,ni->nk", positions[self.tets[self.elems]], self.weights)
+        return at[0], at[1:1 + PAPER_POINT_COUNT], at[1 + PAPER_POINT_COUNT:]
+
+
+def bottom_line_frame(scene, mesh) -> tuple[float, float, float, float]:
+    """(L, y_mid, z_bottom, k) of a mesh in the finger frame [m]."""
+    p = mesh.points
+    length = float(p[:, 0].max())
+    y_mid = 0.5 * float(p[:, 1].min() + p[:, 1].max())
+    z0 = float(p[:, 2].min())
+    if scene.clamp.length is not None:
+        k = scene.clamp.length
+    else:
+        k = float(p[mesh.fixed_nodes, 0].max()) if mesh.fixed_nodes.size else 0.0
+    return length, y_mid, z0, k
+
+
+def make_probes(scene, mesh) -> Probes:
+    """Locate the tip, the paper's points and the bottom line (``[output]`` spacing)."""
+    length, y_mid, z0, k = bottom_line_frame(scene, mesh)
+    samples = max(2, math.ceil(length / scene.output.bottom_line_spacing - 1e-9) + 1)
+    line_s = np.linspace(0.0, length, samples)
+    paper_x = k + np.arange(PAPER_POINT_COUNT) * (length - k) / (PAPER_POINT_COUNT - 1)
+    xs = np.concatenate(([length], paper_x, line_s))
+    pts = np.column_stack((xs, np.full_like(xs, y_mid), np.full_like(xs, z0)))
+    elems, weights = mesh.locator().locate(pts)
+    return Probes(length=length, clamp_length=k, tip=pts[0], paper_points=pts[1:7],
+                  line_s=line_s, line=pts[7:], elems=elems, weights=weights, tets=mesh.tets)
+
+
+def tip_face_weights(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes of the end face x = L and their area shares (sum 1), for a tip load.
+
+    Each boundary triangle on the end face gives a third of its area to each of its
+    nodes, so a uniform traction F / A on the face is the nodal load F * weight.
+    """
+    p, faces = mesh.points, mesh.surface_faces
+    length = p[:, 0].max()
+    on_face = np.all(np.abs(p[faces, 0] - length) <= 1e-9 * length, axis=1)
+    tri = faces[on_face]
+    area = 0.5 * np.linalg.norm(np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]),
+                                axis=1)
+    share = np.bincount(tri.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(p))
+    nodes = np.flatnonzero(share > 0)
+    return nodes.astype(np.int32), share[nodes] / share[nodes].sum()

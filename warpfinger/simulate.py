@@ -1,0 +1,311 @@
+"""Running cases: settle under gravity, follow a load schedule, record frames, write files.
+
+Each case starts from the rest shape, relaxes to static equilibrium under gravity at
+zero load (the settled state, from which all displacements are measured), and then
+follows its schedule: transient (symplectic Euler at a stable step, several steps per
+output frame) or quasi-static (relaxed to equilibrium at every frame). Every frame is
+checked for blow-up before it is recorded, so a failed case keeps its good frames in
+``<case>.partial.npz`` and nothing non-finite reaches disk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import json
+import math
+import os
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+from warpfinger.cases import CaseSpec
+from warpfinger.errors import WarpfingerError
+from warpfinger.mesh import atomic_path, cavity_volumes
+from warpfinger.probes import make_probes, tip_face_weights
+from warpfinger.progress import Progress
+
+RELAX_TOL = 1e-4
+"""Equilibrium tolerance of the settle and quasi-static solves: largest free-node residual
+force over the largest nodal load (gravity, pressure or tip force)."""
+
+
+@dataclass
+class Recording:
+    """Frames of one case, appended one by one (lists until :meth:`arrays`)."""
+
+    time: list = field(default_factory=list)
+    load: list = field(default_factory=list)
+    positions: list = field(default_factory=list)
+    reaction: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+
+class CaseRunner:
+    """Simulates the cases of one scene on one model; the mesh and model are built once."""
+
+    def __init__(self, scene, mesh, *, device: str = "cpu", quasi_static: bool | None = None,
+                 duration: float | None = None, stream=sys.stderr):
+        from warpfinger.model import build_model
+        from warpfinger.solver_explicit import SolverExplicit
+
+        self.scene, self.mesh = scene, mesh
+        self.quasi_static = scene.solver.quasi_static if quasi_static is None else quasi_static
+        self.duration, self.stream = duration, stream
+        self.probes = make_probes(scene, mesh)
+        self.model = build_model(scene, mesh, device=device)
+        if scene.tip_load is not None:
+            nodes, weights = tip_face_weights(mesh)
+            self.model.set_point_load(nodes, weights)
+        self.solver = SolverExplicit(self.model, scene.solver)
+        self.node_mass = self.model.node_mass.numpy().astype(np.float64)
+        self.gravity = np.asarray(scene.gravity.acceleration, dtype=np.float64)
+        self.surface_ids, self.surface_faces = _surface_subset(mesh)
+        self._dm_inv = self.model.tet_dm_inv.numpy().astype(np.float64)
+
+    # --- loads --------------------------------------------------------------------------
+
+    def _apply(self, control, spec: CaseSpec | None, t: float) -> float:
+        value = 0.0 if spec is None else float(spec.schedule.value(t))
+        if spec is not None and spec.load == "tip_load":
+            d = np.asarray(self.scene.tip_load.direction, dtype=np.float64)
+            control.set_point_force(value * d / np.linalg.norm(d))
+        elif self.model.cavity_count:
+            control.set_pressure(value)
+        return value
+
+    # --- one case -----------------------------------------------------------------------
+
+    def run(self, spec: CaseSpec) -> dict:
+        """Simulate one case; return its arrays (docs/run-format.md) and statistics."""
+        solver, model = self.solver, self.model
+        a, b = model.state(), model.state()
+        control = model.control()
+        started = time.perf_counter()
+        self._apply(control, None, 0.0)
+        settle = solver.relax(a, control, tol=RELAX_TOL)
+        solver.check(a, 0, 0.0)
+        settled = a.positions()
+        rate = self.scene.output.frame_rate
+        duration = spec.schedule.duration_s if self.duration is None else self.duration
+        frame_count = int(math.floor(duration * rate + 1e-9)) + 1
+        rec = Recording()
+        stats = {"steps": 0, "settle_steps": int(settle.steps),
+                 "settle_residual": float(settle.residual), "dt_min_s": math.inf,
+                 "dt_max_s": 0.0, "relax_steps": 0}
+        self._record(rec, a, control, 0.0, self._apply(control, spec, 0.0))
+        bar = Progress(spec.name, duration, "s", stream=self.stream)
+        step, t = 0, 0.0
+        failure = None
+        try:
+            for frame in range(1, frame_count):
+                t_frame = frame / rate
+                if self.quasi_static:
+                    value = self._apply(control, spec, t_frame)
+                    stats["relax_steps"] += int(solver.relax(a, control, tol=RELAX_TOL).steps)
+                    t = t_frame
+                    solver.check(a, step, t)
+                else:
+                    n_sub = max(1, math.ceil((t_frame - t) / solver.stable_dt(a)))
+                    dt = (t_frame - t) / n_sub
+                    stats["dt_min_s"] = min(stats["dt_min_s"], dt)
+                    stats["dt_max_s"] = max(stats["dt_max_s"], dt)
+                    for _ in range(n_sub):
+                        self._apply(control, spec, t + 0.5 * dt)
+                        solver.step(a, b, control, dt)
+                        a, b = b, a
+                        step += 1
+                        t += dt
+                    t = t_frame
+                    value = self._apply(control, spec, t)
+                    solver.check(a, step, t)
+                self._record(rec, a, control, t, value)
+                bar.update(t, f"load {value:.4g}")
+        except WarpfingerError as exc:
+            failure = exc
+        stats["steps"] = step
+        stats["wall_s"] = bar.close("" if failure is None else "(failed)")
+        stats["wall_s"] = time.perf_counter() - started
+        arrays = self._arrays(spec, rec, settled)
+        arrays["complete"] = np.bool_(failure is None)
+        return {"arrays": arrays, "stats": stats, "failure": failure}
+
+    def _record(self, rec: Recording, state, control, t: float, value: float) -> None:
+        positions = state.positions()
+        forces = self.solver.compute_forces(state, control).numpy().astype(np.float64)
+        fixed = self.mesh.fixed_nodes
+        # Clamp reaction: what holds the fixed nodes in place against every other force.
+        reaction = -(forces[fixed].sum(axis=0)
+                     + self.node_mass[fixed].sum() * self.gravity)
+        rec.time.append(t)
+        rec.load.append(value)
+        rec.positions.append(positions.astype(np.float32))
+        rec.reaction.append(reaction)
+
+    def _arrays(self, spec: CaseSpec, rec: Recording, settled: np.ndarray) -> dict:
+        mesh, probes = self.mesh, self.probes
+        pos = np.stack(rec.positions) if rec.positions else np.zeros((0, mesh.node_count, 3),
+                                                                        np.float32)
+        pos64 = pos.astype(np.float64)
+        reads = [probes.read(p) for p in pos64]
+        tip0, paper0, line0 = probes.read(settled)
+        load = np.asarray(rec.load, dtype=np.float64)
+        cavity_count = mesh.cavity_count
+        pressure = (np.repeat(load[:, None], cavity_count, axis=1) if spec.load == "pressure"
+                    else np.zeros((len(load), cavity_count)))
+        vols = np.array([cavity_volumes(p, mesh.pressure_faces, mesh.pressure_face_cavity,
+                                        cavity_count) for p in pos64]).reshape(len(load),
+                                                                              cavity_count)
+        direction = (np.asarray(self.scene.tip_load.direction) / np.linalg.norm(
+            self.scene.tip_load.direction) if spec.load == "tip_load" else np.zeros(3))
+        surface_cavity = _surface_face_cavity(mesh)
+        return {
+            "case": np.str_(spec.name), "kind": np.str_(spec.kind),
+            "level_pa": np.float64(spec.level if spec.load == "pressure" else math.nan),
+            "seed": np.int64(spec.seed),
+            "time_s": np.asarray(rec.time, dtype=np.float64),
+            "pressure_pa": pressure,
+            "tip_force_n": load[:, None] * direction[None, :],
+            "tip_m": np.array([r[0] for r in reads]).reshape(-1, 3),
+            "settled_tip_m": tip0,
+            "paper_points_m": np.array([r[1] for r in reads]).reshape(-1, 6, 3),
+            "bottom_line_s_m": probes.line_s,
+            "bottom_line_m": np.array([r[2] for r in reads]).reshape(-1, len(probes.line_s), 3),
+            "settled_bottom_line_m": line0,
+            "surface_faces": self.surface_faces,
+            "surface_face_cavity": surface_cavity,
+            "surface_node_ids": self.surface_ids,
+            "surface_rest_m": mesh.points[self.surface_ids],
+            "surface_points_m": pos[:, self.surface_ids],
+            "node_points_m": pos,
+            "rest_points_m": mesh.points,
+            "tets": mesh.tets,
+            "cavity_volume_m3": vols,
+            "clamp_reaction_n": np.asarray(rec.reaction, dtype=np.float64).reshape(-1, 3),
+            "peak_stretch": np.array([self._peak_stretch(p) for p in pos64]),
+            "scene_toml": np.str_(self.scene.to_toml()),
+        }
+
+    def _peak_stretch(self, positions: np.ndarray) -> float:
+        """Largest principal stretch over all elements, sqrt(max eig(F^T F))."""
+        x = positions[self.mesh.tets]
+        ds = (x[:, 1:] - x[:, :1]).transpose(0, 2, 1)
+        F = ds @ self._dm_inv
+        return float(np.sqrt(np.linalg.eigvalsh(np.swapaxes(F, 1, 2) @ F).max()))
+
+
+def _surface_subset(mesh) -> tuple[np.ndarray, np.ndarray]:
+    ids, faces = np.unique(mesh.surface_faces, return_inverse=True)
+    return ids.astype(np.int32), faces.reshape(-1, 3).astype(np.int32)
+
+
+def _surface_face_cavity(mesh) -> np.ndarray:
+    """Cavity id of each boundary face, -1 on the outer surface."""
+    out = np.full(len(mesh.surface_faces), -1, dtype=np.int32)
+    if len(mesh.pressure_faces):
+        key = {tuple(sorted(f)): c for f, c in zip(mesh.pressure_faces.tolist(),
+                                                    mesh.pressure_face_cavity.tolist())}
+        for i, f in enumerate(mesh.surface_faces.tolist()):
+            out[i] = key.get(tuple(sorted(f)), -1)
+    return out
+
+
+def write_case(out_dir: Path, arrays: dict, partial: bool = False) -> Path:
+    """Write a case's arrays to ``<case>.npz`` (``.partial.npz`` if it failed), atomically."""
+    name = str(arrays["case"]) + (".partial.npz" if partial else ".npz")
+    path = Path(out_dir) / name
+    for key, value in arrays.items():
+        if isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.all(
+                np.isfinite(value)) and key != "level_pa":
+            raise WarpfingerError(f"refusing to write {path}: {key} holds non-finite values")
+    tmp = atomic_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_json(path: Path, data: dict) -> None:
+    tmp = atomic_path(path)
+    try:
+        tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(type(value).__name__)
+
+
+def case_summary(spec: CaseSpec, result: dict) -> dict:
+    """The ``summary.json`` entry of one case."""
+    arrays, stats = result["arrays"], result["stats"]
+    disp = arrays["tip_m"] - arrays["settled_tip_m"]
+    mag = np.linalg.norm(disp, axis=1) if len(disp) else np.zeros(1)
+    entry = {
+        "kind": spec.kind, "load": spec.load, "frames": int(len(arrays["time_s"])),
+        "complete": bool(arrays["complete"]),
+        **{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+           for k, v in stats.items()},
+        "final_tip_displacement_mm": (disp[-1] * 1e3).tolist() if len(disp) else None,
+        "peak_tip_displacement_mm": float(mag.max() * 1e3),
+        "peak_stretch": float(arrays["peak_stretch"].max()) if len(disp) else None,
+        "contact": "not modelled",
+    }
+    if spec.kind == "level":
+        entry["level"] = spec.level
+    if spec.seed >= 0:
+        entry["seed"] = spec.seed
+    if result["failure"] is not None:
+        entry["failure"] = str(result["failure"])
+    return entry
+
+
+def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
+             quasi_static: bool | None = None, duration: float | None = None,
+             mesh=None, command: str = "", stream=sys.stderr) -> dict:
+    """Simulate ``cases`` of ``scene`` and write ``out_dir/<case>.npz`` and ``summary.json``.
+
+    Returns:
+        The summary (also written to ``summary.json`` after every case).
+
+    Raises:
+        WarpfingerError: a case that blew up (after its good frames were written).
+    """
+    import warp as wp
+
+    from warpfinger import __version__
+    from warpfinger.mesher import build_mesh
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mesh = build_mesh(scene) if mesh is None else mesh
+    runner = CaseRunner(scene, mesh, device=device, quasi_static=quasi_static,
+                        duration=duration, stream=stream)
+    summary = {"scene": scene.name, "warpfinger_version": __version__,
+               "warp_version": wp.config.version, "device": device,
+               "solver": scene.solver.kind, "quasi_static": runner.quasi_static,
+               "command": command, "node_count": mesh.node_count, "tet_count": mesh.tet_count,
+               "cases": {}}
+    for spec in cases:
+        result = runner.run(spec)
+        summary["cases"][spec.name] = case_summary(spec, result)
+        if result["failure"] is None:
+            write_case(out_dir, result["arrays"])
+        elif len(result["arrays"]["time_s"]):
+            write_case(out_dir, result["arrays"], partial=True)
+        write_json(out_dir / "summary.json", summary)
+        if result["failure"] is not None:
+            raise result["failure"]
+    return summary
