@@ -15,6 +15,16 @@ from warpfinger import __version__
 from warpfinger.errors import WarpfingerError
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows a flag's default in ``--help`` only when it has one worth showing."""
+
+    def _get_help_string(self, action):
+        shown = "default:" in (action.help or "")
+        if shown or action.default in (None, False, [], argparse.SUPPRESS):
+            return action.help
+        return super()._get_help_string(action)
+
+
 def scene_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("scene", help="scene file, or a built-in scene name (pneunet, cantilever)")
     p.add_argument("--set", dest="overrides", action="append", default=[],
@@ -27,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="warpfinger",
         description="Pneumatic soft-finger simulation in NVIDIA Warp, and sensor placement "
                     "for linear tip readouts.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     parser.add_argument("--version", action="version", version=f"warpfinger {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     _register_mesh(sub)
@@ -47,7 +57,7 @@ COMMAND_MODULES: tuple[str, ...] = (
 
 def _register_mesh(sub) -> None:
     mesh = sub.add_parser("mesh", help="mesh a scene's finger and print a summary",
-                          formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                          formatter_class=HelpFormatter)
     scene_args(mesh)
     mesh.add_argument("--max-size-mm", type=float, default=None, metavar="H",
                       help="largest grid spacing [mm] (default: the scene's mesh.max_size_mm)")

@@ -37,11 +37,13 @@ def add_output_args(p: argparse.ArgumentParser, *, vtk: bool = True) -> None:
 
 
 def register(sub) -> None:
+    from warpfinger.cli import HelpFormatter
+
     p = sub.add_parser(
         "export", help="write USD / rerun / ParaView files of a saved run",
         description="Write a saved run's cases as USD animations (one file per case), one "
                     "rerun recording, and/or ParaView .pvd/.vtu series.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=HelpFormatter)
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory from warpfinger simulate")
     add_output_args(p)
     p.add_argument("--case", dest="cases", action="append", default=argparse.SUPPRESS,

@@ -8,10 +8,12 @@ import sys
 
 
 def register(sub) -> None:
+    from warpfinger.cli import HelpFormatter
+
     from warpfinger.cli import scene_args
 
     p = sub.add_parser("simulate", help="simulate a scene's cases and write a run directory",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                       formatter_class=HelpFormatter,
                        description="Settle under gravity, then follow each load schedule; "
                                    "write DIR/<case>.npz and DIR/summary.json "
                                    "(docs/run-format.md).")
@@ -37,6 +39,9 @@ def register(sub) -> None:
                    help="mesh grid spacing [mm] (default: the scene's)")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="run directory (default: runs/<scene>)")
+    from warpfinger.cli_export import add_output_args
+
+    add_output_args(p)
     p.set_defaults(run=cmd_simulate)
 
 
@@ -45,10 +50,12 @@ def cmd_simulate(args) -> int:
     from pathlib import Path
 
     from warpfinger.cases import driving_load, plan_cases
+    from warpfinger.cli_export import check_output_args, open_exporters
     from warpfinger.errors import WarpfingerError
     from warpfinger.scene import load_scene
     from warpfinger.simulate import simulate
 
+    check_output_args(args)
     overrides = list(args.overrides)
     if args.max_size_mm is not None:
         overrides.append(f"mesh.max_size_mm={args.max_size_mm!r}")
@@ -77,16 +84,20 @@ def cmd_simulate(args) -> int:
     device = _check_device(scene.solver.device)
     cases = plan_cases(scene, schedule=args.schedule, levels=levels, seed=args.seed)
     out = Path(args.out) if args.out else Path("runs") / scene.name
-    summary = simulate(scene, cases, out, device=device,
-                       quasi_static=True if args.quasi_static else None,
-                       duration=args.duration_s,
-                       command=shlex.join(["warpfinger", *sys.argv[1:]]))
+    with open_exporters(args, [c.name for c in cases]) as exporters:
+        summary = simulate(scene, cases, out, device=device,
+                           quasi_static=True if args.quasi_static else None,
+                           duration=args.duration_s, exporters=exporters,
+                           command=shlex.join(["warpfinger", *sys.argv[1:]]))
+        written = exporters.close()
     for name, case in summary["cases"].items():
         final = case["final_tip_displacement_mm"]
         print(f"{name}: {case['frames']} frames, {case['steps']} steps, "
               f"{case['wall_s']:.1f} s wall; final tip displacement "
               f"x {final[0]:+.2f} mm, z {final[2]:+.2f} mm")
     print(f"wrote {out}")
+    for path in written:
+        print(f"wrote {path}")
     return 0
 
 

@@ -248,6 +248,17 @@ def _json_default(value):
     raise TypeError(type(value).__name__)
 
 
+def _export_case(exporters, path: Path) -> None:
+    from warpfinger.export_frames import case_frames, case_info
+    from warpfinger.runs import load_case
+
+    case = load_case(path)
+    exporters.begin(case_info(case))
+    for frame in case_frames(case, volume=exporters.needs_volume):
+        exporters.add_frame(frame)
+    exporters.end()
+
+
 def case_summary(spec: CaseSpec, result: dict) -> dict:
     """The ``summary.json`` entry of one case."""
     arrays, stats = result["arrays"], result["stats"]
@@ -274,8 +285,13 @@ def case_summary(spec: CaseSpec, result: dict) -> dict:
 
 def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
              quasi_static: bool | None = None, duration: float | None = None,
-             mesh=None, command: str = "", stream=sys.stderr) -> dict:
+             mesh=None, command: str = "", stream=sys.stderr, exporters=None) -> dict:
     """Simulate ``cases`` of ``scene`` and write ``out_dir/<case>.npz`` and ``summary.json``.
+
+    Args:
+        exporters: A :class:`warpfinger.cli_export.Exporters` (USD, rerun, ParaView); each
+            finished case is written to them from its saved file, exactly as
+            ``warpfinger export`` would.
 
     Returns:
         The summary (also written to ``summary.json`` after every case).
@@ -302,7 +318,9 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
         result = runner.run(spec)
         summary["cases"][spec.name] = case_summary(spec, result)
         if result["failure"] is None:
-            write_case(out_dir, result["arrays"])
+            path = write_case(out_dir, result["arrays"])
+            if exporters is not None:
+                _export_case(exporters, path)
         elif len(result["arrays"]["time_s"]):
             write_case(out_dir, result["arrays"], partial=True)
         write_json(out_dir / "summary.json", summary)
