@@ -70,7 +70,9 @@ def _search_args(p: argparse.ArgumentParser) -> None:
 
 def register(sub) -> None:
     """Add the ``sweep`` and ``sweep-measured`` sub-commands."""
-    fmt = argparse.ArgumentDefaultsHelpFormatter
+    from warpfinger.cli import HelpFormatter
+
+    fmt = HelpFormatter
     p = sub.add_parser("sweep", formatter_class=fmt,
                        help="sensor count / placement sweep on a run directory")
     p.add_argument("run_dir", metavar="RUN_DIR", help="run directory of warpfinger simulate")
