@@ -98,6 +98,27 @@ class CaseInfo:
         return float(0.5 * extent) or 1.0
 
 
+class ExporterBase:
+    """Context-manager behaviour shared by the exporters: ``close`` on success, ``abort``
+    on an exception (or Ctrl-C), so that no half-written file is left."""
+
+    def close(self):
+        raise NotImplementedError
+
+    def abort(self) -> None:
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+        return False
+
+
 @dataclass(frozen=True, kw_only=True, eq=False)
 class Frame:
     """One output frame, given to ``add_frame``.

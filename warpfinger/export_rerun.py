@@ -32,7 +32,8 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from warpfinger.export_frames import (CaseInfo, ExportError, Frame, StrideFilter, colour_map,
+from warpfinger.export_frames import (CaseInfo, ExporterBase, ExportError, Frame, StrideFilter,
+                                      colour_map,
                                       publish_file, safe_name, sample_line, sensor_signals,
                                       surface_displacement)
 
@@ -175,7 +176,7 @@ def _recording_id() -> str:
     return str(uuid.uuid4())
 
 
-class ExporterRerun:
+class ExporterRerun(ExporterBase):
     """Logs the cases of a run, frame by frame, into one rerun recording.
 
     Example::
@@ -250,16 +251,6 @@ class ExporterRerun:
         if self._sinks is not None:
             sinks, self._sinks = self._sinks, None
             sinks.abort()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-        return False
 
 
 class _CaseLog:

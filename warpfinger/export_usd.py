@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from warpfinger.export_frames import (CaseInfo, ExportError, Frame, StrideFilter, colour_map,
+from warpfinger.export_frames import (CaseInfo, ExporterBase, ExportError, Frame, StrideFilter,
+                                      colour_map,
                                       publish_file, sample_line, surface_displacement)
 
 USD_FORMATS = ("usdc", "usda")
@@ -42,7 +43,7 @@ PATH_WIDTH_M = 1.0e-3
 """Displayed width of the tip path [m]."""
 
 
-class ExporterUSD:
+class ExporterUSD(ExporterBase):
     """Writes one USD stage per case into a directory, frame by frame.
 
     Example::
@@ -110,16 +111,6 @@ class ExporterUSD:
         if self._case is not None:
             self.end()
         return self.written
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-        return False
 
 
 class _CaseStage:

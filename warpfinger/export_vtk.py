@@ -23,7 +23,8 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from warpfinger.export_frames import CaseInfo, ExportError, Frame, StrideFilter, publish_file
+from warpfinger.export_frames import (CaseInfo, ExporterBase, ExportError, Frame, StrideFilter,
+                                      publish_file)
 
 
 def rest_shape_inverse(rest_points: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -54,7 +55,7 @@ def element_fields(F: np.ndarray, material) -> dict[str, np.ndarray]:
             "J": np.linalg.det(F)}
 
 
-class ExporterVTK:
+class ExporterVTK(ExporterBase):
     """Writes ``<case>.pvd`` and ``<case>/<case>_NNNNN.vtu`` into a directory, frame by frame.
 
     Args:
@@ -165,16 +166,6 @@ class ExporterVTK:
     def close(self) -> list[Path]:
         self.end()
         return self.written
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, exc, tb):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abort()
-        return False
 
 
 def read_pvd(path) -> list[tuple[float, Path]]:
