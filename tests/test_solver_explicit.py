@@ -1,0 +1,537 @@
+"""The explicit solver (warpfinger.solver_explicit, kernels/fem.py) against closed forms.
+
+Energy and forces (forces are minus the gradient of the discrete energy, both volumetric
+options), homogeneous uniaxial tension against the compressible Yeoh closed form, the
+stability limit of symplectic Euler, energy conservation without damping, clamps,
+bitwise reproducibility, the run checks, and the slender cantilever against beam theory
+with a measured convergence rate.
+
+Tolerances use u = 2^-24 (float32 unit roundoff) times a count of roundings (Higham,
+Accuracy and Stability of Numerical Algorithms, ch. 3), or the relaxation tolerance
+where a run is relaxed to equilibrium, or the time step where one is integrated.
+"""
+
+import functools
+import math
+import os
+
+import numpy as np
+import pytest
+import warp as wp
+from scipy.optimize import brentq
+
+from warpfinger.kernels import fem
+from warpfinger.material import uniaxial_nominal_stress_compressible
+from warpfinger.mesher import build_mesh
+from warpfinger.model import DOF_ALL, build_model
+from warpfinger.scene import load_scene
+from warpfinger.solver_explicit import SimulationError, SolverExplicit
+
+wp.init()
+U32 = 2.0**-24  # float32 unit roundoff
+NO_GRAVITY = "gravity.acceleration_m_s2=[0.0, 0.0, 0.0]"
+
+
+def box(length_mm, width_mm, height_mm, h_mm, layers, *extra):
+    """A box scene (cantilever scene with its geometry overridden), mesh, model, solver."""
+    scene = load_scene("cantilever", [
+        f"geometry.length_mm={length_mm}", f"geometry.width_mm={width_mm}",
+        f"geometry.height_mm={height_mm}", f"clamp.length_mm={length_mm / 10}",
+        f"sensors.length_mm={length_mm / 20}", f"mesh.max_size_mm={h_mm}",
+        f"mesh.min_layers={layers}", *extra])
+    mesh = build_mesh(scene)
+    model = build_model(scene, mesh)
+    return scene, mesh, model, SolverExplicit(model, scene.solver)
+
+
+def yeoh_energy_f64(F, c10, c20, c30, K):
+    """Split Yeoh energy density W(F) [Pa] in float64 (independent of the kernels)."""
+    J = np.linalg.det(F)
+    a = J ** (-2.0 / 3.0) * np.sum(F * F) - 3.0
+    return c10 * a + c20 * a**2 + c30 * a**3 + 0.5 * K * (J - 1.0) ** 2
+
+
+def elastic_energy_f64(model, x, volumetric):
+    """The discrete elastic energy [J] of ``compute_forces``, in float64 from positions x.
+
+    sum_e V_e W_dev(F_e) + (nodal: sum_a V_a U(v_a / V_a); element: sum_e V_e U(J_e)),
+    independent of the float32 kernels (whose I1b - 3 loses digits at small strain).
+    """
+    tets = model.mesh.tets
+    X = model.rest_positions_np
+    Dm = (X[tets[:, 1:]] - X[tets[:, :1]]).transpose(0, 2, 1)
+    Ds = (x[tets[:, 1:]] - x[tets[:, :1]]).transpose(0, 2, 1)
+    F = Ds @ np.linalg.inv(Dm)
+    J = np.linalg.det(F)
+    a = J ** (-2.0 / 3.0) * np.sum(F * F, axis=(1, 2)) - 3.0
+    V = model.tet_rest_volume_np
+    energy = np.sum(V * (model.c10 * a + model.c20 * a**2 + model.c30 * a**3))
+    if volumetric == "element":
+        return energy + np.sum(V * 0.5 * model.bulk * (J - 1.0) ** 2)
+    v_node = np.bincount(tets.ravel(), weights=np.repeat(J * V / 4, 4), minlength=len(X))
+    V_node = np.bincount(tets.ravel(), weights=np.repeat(V / 4, 4), minlength=len(X))
+    return energy + np.sum(V_node * 0.5 * model.bulk * (v_node / V_node - 1.0) ** 2)
+
+
+def lowest_and_highest_omega(model, solver, iterations=300):
+    """omega_max^2 = max eig M^-1 K at rest [rad/s], by power iteration on force differences."""
+    X = model.rest_positions_np
+    state = model.state()
+    f0 = solver.compute_forces(state).numpy().astype(np.float64)
+    free = (model.fixed_mask_np == 0)[:, None]
+    v = np.random.default_rng(0).standard_normal(X.shape) * free
+    eps, lam = 1e-7, 0.0
+    for _ in range(iterations):
+        v /= np.linalg.norm(v)
+        state.set_positions(X + eps * v)
+        Kv = -(solver.compute_forces(state).numpy().astype(np.float64) - f0) / eps
+        w = Kv / model.node_mass_np[:, None] * free
+        lam, v = float(np.sum(v * w)), w
+    return math.sqrt(lam)
+
+
+# --- Energy and forces -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("volumetric", ["nodal", "element"])
+def test_forces_are_minus_the_energy_gradient(volumetric):
+    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2, f'solver.volumetric="{volumetric}"')
+    rng = np.random.default_rng(4)
+    # Random 0.1 mm jiggle on 1.25 mm cells: J from 0.3 to 1.5, no element inverted.
+    x = model.rest_positions_np + 0.1e-3 * rng.standard_normal(model.rest_positions_np.shape)
+    state = model.state(requires_grad=True)
+    state.set_positions(x)
+    solver.check(state, 0, 0.0)
+    f = solver.compute_forces(state).numpy().astype(np.float64)
+
+    T, N = model.tet_count, model.node_count
+    e_tet = wp.zeros(T, dtype=float, requires_grad=True)
+    e_node = wp.zeros(N, dtype=float, requires_grad=True)
+    volume = wp.zeros(N, dtype=float, requires_grad=True)
+    nodal = int(volumetric == "nodal")
+    with wp.Tape() as tape:
+        wp.launch(fem.tet_energy_kernel, dim=T,
+                  inputs=[state.particle_q, state.particle_q_lo, model.tet_indices,
+                          model.tet_dm_inv, model.tet_rest_volume, model.c10, model.c20,
+                          model.c30, model.bulk, nodal], outputs=[e_tet])
+        if nodal:
+            wp.launch(fem.tet_volume_scatter_kernel, dim=T,
+                      inputs=[state.particle_q, state.particle_q_lo, model.tet_indices],
+                      outputs=[volume])
+            wp.launch(fem.node_volume_energy_kernel, dim=N,
+                      inputs=[volume, model.node_rest_volume, model.bulk], outputs=[e_node])
+    grads = {e_tet: wp.ones(T, dtype=float)}
+    if nodal:
+        grads[e_node] = wp.ones(N, dtype=float)
+    tape.backward(grads=grads)
+    grad = state.particle_q.grad.numpy().astype(np.float64)
+    # Reference: f = -dE/dx, E = sum_e V_e W_dev(F_e) + (nodal: sum_a V_a U(J_a);
+    # element: sum_e V_e U(J_e)). Both sides are float32 evaluations of ~100
+    # operations per element, <= 24 elements per node: 100 * 24 * u = 1.4e-4.
+    assert np.max(np.abs(f + grad)) <= 100 * 24 * U32 * np.max(np.abs(f))
+    assert np.max(np.abs(f)) > 1e-3  # a deformed state with real forces [N]
+    # Independent check: central differences of the float64 energy. Step 1e-8 m: the
+    # truncation error ~ h^2 d3E is far below the float32 force error, the rounding
+    # error ~ 1e-16 E / h is about 1e-10 N.
+    x = state.positions()
+    for a, i in zip(rng.integers(0, N, 12), rng.integers(0, 3, 12)):
+        step = np.zeros_like(x)
+        step[a, i] = 1e-8
+        dE = (elastic_energy_f64(model, x + step, volumetric)
+              - elastic_energy_f64(model, x - step, volumetric)) / 2e-8
+        assert -dE == pytest.approx(f[a, i], abs=100 * 24 * U32 * np.max(np.abs(f)))
+
+
+@pytest.mark.parametrize("volumetric", ["nodal", "element"])
+def test_homogeneous_energy_is_volume_times_density(volumetric):
+    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2, f'solver.volumetric="{volumetric}"')
+    F = np.array([[1.3, 0.2, 0.0], [-0.1, 0.9, 0.15], [0.05, 0.0, 1.1]])
+    state = model.state()
+    state.set_positions(model.rest_positions_np @ F.T)
+    energy = solver.energies(state)["elastic"]
+    V = model.tet_rest_volume_np.sum()
+    # Reference: homogeneous F gives J_a = J_e = det F at every node and element, so
+    # E = V W(F) for both options. float32 W: F from ~9 products and sums, I1b and J^-2/3
+    # ~15 more, a = I1b - 3 = 0.15 amplifies by 3 / 0.15 = 20: <= 50 u relative.
+    m = scene.material
+    expected = V * yeoh_energy_f64(F, m.c10, m.c20, m.c30, m.bulk)
+    assert energy == pytest.approx(expected, rel=50 * U32)
+    # ... and the float64 reimplementation used below agrees to float64 rounding.
+    assert elastic_energy_f64(model, state.positions(), volumetric) == pytest.approx(
+        expected, rel=1e-12)
+
+
+def test_rigid_motion_produces_no_elastic_force():
+    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2)
+    q, _ = np.linalg.qr(np.random.default_rng(5).standard_normal((3, 3)))
+    R = q * np.sign(np.linalg.det(q))
+    state = model.state()
+    state.set_positions(model.rest_positions_np @ R.T + 0.05)
+    f = solver.compute_forces(state).numpy()
+    # Reference: W(R) = 0 and P(R) = 0 (frame indifference). Rounding of the rotated
+    # coordinates (~u |x|) over edges h = 1.25 mm gives strains ~ u |x| / h, stresses
+    # ~ K u |x| / h on faces ~ h^2: nodal forces <= 24 K u |x| h.
+    bound = 24 * model.bulk * U32 * 0.07 * 1.25e-3
+    assert np.max(np.abs(f)) <= bound
+
+
+# --- Homogeneous uniaxial tension --------------------------------------------------------
+
+
+@pytest.mark.parametrize("volumetric", ["nodal", "element"])
+def test_uniaxial_tension_matches_compressible_closed_form(volumetric):
+    # One 10 mm cube (2 x 2 x 2 cells, 48 tets), symmetry constraints: x held on x = 0
+    # and (prescribed) on x = L, y on y = 0, z on z = 0; the faces y = L and z = L are
+    # free. The exact solution is homogeneous, F = diag(lam, lt, lt), which linear tets
+    # (and both volumetric options: J_a = J_e = J) represent exactly.
+    L = 10e-3
+    scene, mesh, model, solver = box(10, 10, 10, 5, 2, NO_GRAVITY,
+                                     f'solver.volumetric="{volumetric}"')
+    X = model.rest_positions_np
+    model.free_constraints()
+    end = np.flatnonzero(np.abs(X[:, 0] - L) < 1e-9)
+    model.constrain(np.flatnonzero(np.abs(X[:, 0]) < 1e-9), "x")
+    model.constrain(end, "x")
+    model.constrain(np.flatnonzero(np.abs(X[:, 1]) < 1e-9), "y")
+    model.constrain(np.flatnonzero(np.abs(X[:, 2]) < 1e-9), "z")
+    side = np.flatnonzero(np.abs(X[:, 1] - L) < 1e-9)
+    state, control = model.state(), model.control()
+    m = scene.material
+    for lam in (1.25, 1.5, 2.0, 2.5, 3.0):
+        target = X.copy()
+        target[:, 0] *= lam
+        control.set_target(target)
+        result = solver.relax(state, control, tol=1e-6)
+        assert result.converged
+        f = solver.compute_forces(state).numpy().astype(np.float64)
+        P11 = -f[end, 0].sum() / (L * L)  # reaction on the pulled face / rest area
+        lt = state.positions()[side, 1].mean() / L
+        P_ref, lt_ref = uniaxial_nominal_stress_compressible(lam, m.c10, m.c20, m.c30, m.bulk)
+        # Reference: P11 = 2 W1 J^(-2/3) (lam^2 - lt^2) / lam with P22(lam, lt) = 0
+        # (warpfinger.material). Relaxed to 1e-6; the brief asks for 1 %.
+        assert P11 == pytest.approx(P_ref, rel=1e-3)
+        assert lt == pytest.approx(lt_ref, rel=1e-4)
+        # Homogeneous: every node where F X puts it.
+        x = state.positions()
+        assert np.max(np.abs(x - X * [lam, lt_ref, lt_ref])) < 1e-4 * L
+
+
+# --- Time stepping -----------------------------------------------------------------------
+
+
+def test_symplectic_euler_is_stable_below_two_over_omega_max_only():
+    scene, mesh, model, solver = box(20, 5, 5, 2.5, 2, NO_GRAVITY)
+    omega = lowest_and_highest_omega(model, solver)
+    # CFL estimate vs the exact limit: measured 2 / omega_max = 0.89 - 1.17 min l/c on
+    # the project's meshes; with cfl_safety = 0.5 the step is at most 0.57 of the limit.
+    assert solver.stable_dt(model.state()) <= 0.6 * 2.0 / omega
+    rng = np.random.default_rng(6)
+
+    def amplitude_after(dt, steps=100):
+        a, b, control = model.state(), model.state(), model.control()
+        a.set_positions(model.rest_positions_np + 1e-6 * rng.standard_normal((model.node_count, 3)))
+        for _ in range(steps):
+            solver.step(a, b, control, dt, damping=0.0)
+            a, b = b, a
+        return np.max(np.abs(a.positions() - model.rest_positions_np))
+
+    # Reference: v+ = v - dt w^2 x, x+ = x + dt v+ has eigenvalues lambda with
+    # lambda + 1/lambda = 2 - (w dt)^2: |lambda| = 1 for w dt < 2, and at w dt = 2.1
+    # lambda = -1.88, so 100 steps grow the top mode by 1.88^100 = 1e27.
+    assert amplitude_after(0.95 * 2.0 / omega) < 1e-4
+    grown = amplitude_after(1.05 * 2.0 / omega)
+    assert not grown < 1e-2  # > 1e-2 m, or no longer finite
+
+
+def test_stable_dt_follows_the_deformation():
+    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2)
+    state = model.state()
+    dt0 = solver.stable_dt(state)
+    # Uniform scaling x = s X: altitudes scale by s, I1b (so mu_eff) is unchanged:
+    # dt(s X) = s dt(X).
+    state.set_positions(0.5 * model.rest_positions_np)
+    assert solver.stable_dt(state) == pytest.approx(0.5 * dt0, rel=20 * U32)
+    # Isochoric stretch F = diag(l, 1/sqrt l, 1/sqrt l): altitudes change and the
+    # tangent shear modulus rises with I1b; the estimate must follow both.
+    l = 2.0
+    F = np.diag([l, l**-0.5, l**-0.5])
+    state.set_positions(model.rest_positions_np @ F.T)
+    X = state.positions()
+    tets = mesh.tets
+    e = X[tets[:, 1:]] - X[tets[:, :1]]
+    v6 = np.linalg.det(e)
+    faces = [np.cross(e[:, 0], e[:, 1]), np.cross(e[:, 1], e[:, 2]), np.cross(e[:, 2], e[:, 0]),
+             np.cross(e[:, 1] - e[:, 0], e[:, 2] - e[:, 0])]
+    altitude = v6 / np.max([np.linalg.norm(a, axis=1) for a in faces], axis=0)
+    m = scene.material
+    a = l**2 + 2 / l - 3
+    mu = 2 * (m.c10 + 2 * m.c20 * a + 3 * m.c30 * a**2)
+    expected = solver.cfl_safety * altitude.min() / math.sqrt((m.bulk + 4 / 3 * mu) / m.density)
+    assert solver.stable_dt(state) == pytest.approx(expected, rel=1e-5)
+
+
+def test_undamped_energy_error_is_bounded_and_shrinks_with_dt():
+    # Coarse cantilever swinging under full gravity from an initial bending velocity.
+    scene, mesh, model, solver = box(118, 10, 5, 2.5, 2,
+                                     "gravity.acceleration_m_s2=[0.0, 0.0, -9.81]",
+                                     "clamp.length_mm=12.0")
+    X = model.rest_positions_np
+    xi = np.clip((X[:, 0] - 0.012) / 0.106, 0.0, None)
+    v0 = np.zeros_like(X)
+    v0[:, 2] = 2.0 * xi**2  # [m/s], tip 2 m/s upward
+    duration = 0.02  # [s], ~ 1/8 of the lowest period on this mesh
+    dt0 = solver.stable_dt(model.state())
+    g = np.array(model.gravity, dtype=np.float64)
+
+    def energy_error(dt):
+        """max |E_n - E_first| / max kinetic energy over the run."""
+        a, b, control = model.state(), model.state(), model.control()
+        a.particle_qd.assign(v0.astype(np.float32))
+        total, kinetic = [], []
+        v_prev = a.velocities()
+        every = int(round(25 * dt0 / dt))
+        for n in range(int(round(duration / dt))):
+            solver.step(a, b, control, dt, damping=0.0)
+            if n % every == 0 and n > 0:
+                # Symplectic Euler is leapfrog with v_{n+1} = v_{n+1/2}; the velocity at
+                # x_n is (v_{n-1/2} + v_{n+1/2}) / 2. Energies in float64 from x_n.
+                x = a.positions()
+                v_mid = 0.5 * (v_prev + b.velocities())
+                t = 0.5 * np.sum(model.node_mass_np[:, None] * v_mid**2)
+                total.append(elastic_energy_f64(model, x, "nodal")
+                             - np.sum(model.node_mass_np * (x @ g)) + t)
+                kinetic.append(t)
+            v_prev = b.velocities()
+            a, b = b, a
+        return np.max(np.abs(np.array(total) - total[0])) / max(kinetic)
+
+    e1, e2 = energy_error(dt0), energy_error(dt0 / 2)
+    # Reference: leapfrog conserves a modified energy H + O(dt^2): the error of H is
+    # bounded (no drift; measured 1.7e-6 over 900 steps) and falls by 4 when dt halves
+    # (measured 4.1). float32 velocities put a floor of ~ 2e-7 (u of the kinetic
+    # energy, measured at dt0 / 4), hence 2.5 rather than 4.
+    assert e1 < 1e-4
+    assert e2 < e1 / 2.5
+
+
+def test_advance_ends_exactly_and_matches_manual_steps():
+    scene, mesh, model, solver = box(20, 5, 5, 2.5, 2)
+    control = model.control()
+    dt = solver.stable_dt(model.state())
+    duration = 10.5 * dt  # ten full steps and a half step
+
+    def ramp(t, c):
+        c.set_point_force([0.0, 0.0, -1e-3 * t / duration])
+
+    model.set_point_load(np.flatnonzero(model.rest_positions_np[:, 0] > 0.0199))
+    a, b = model.state(), model.state()
+    a, b, t, n = solver.advance(a, b, control, duration, on_step=ramp)
+    # Reference: 11 steps, the last one shortened so that t = duration exactly
+    # (the dt estimate is refreshed only every 100 steps, so all full steps use dt).
+    assert n == 11 and t == pytest.approx(duration, rel=1e-12)
+    c, d, t = model.state(), model.state(), 0.0
+    for _ in range(11):
+        ramp(t, control)
+        solver.step(c, d, control, min(dt, duration - t))
+        c, d, t = d, c, t + min(dt, duration - t)
+    assert np.array_equal(a.particle_q.numpy(), c.particle_q.numpy())
+
+
+def test_clamped_nodes_never_move():
+    scene = load_scene("pneunet")
+    model = build_model(scene, build_mesh(scene, max_size=6e-3))
+    solver = SolverExplicit(model, scene.solver)
+    a, b, control = model.state(), model.state(), model.control()
+    control.set_pressure(19e3)
+    dt = solver.stable_dt(a)
+    for _ in range(100):
+        solver.step(a, b, control, dt)
+        a, b = b, a
+    fixed = model.fixed_mask_np == DOF_ALL
+    assert fixed.sum() == len(model.mesh.fixed_nodes) > 0
+    # Reference: x = X and v = 0 on clamped nodes, bit for bit.
+    assert np.array_equal(a.particle_q.numpy()[fixed], model.rest_positions.numpy()[fixed])
+    assert not a.particle_q_lo.numpy()[fixed].any() and not a.particle_qd.numpy()[fixed].any()
+    assert np.max(np.abs(a.positions() - model.rest_positions_np)) > 1e-4  # the rest moved
+
+
+def test_same_scene_twice_gives_bit_identical_positions():
+    def run():
+        scene = load_scene("pneunet")
+        model = build_model(scene, build_mesh(scene, max_size=6e-3))
+        solver = SolverExplicit(model, scene.solver)
+        a, b, control = model.state(), model.state(), model.control()
+        dt = solver.stable_dt(a)
+        for n in range(60):
+            control.set_pressure(19e3 * n / 60)
+            solver.step(a, b, control, dt)
+            a, b = b, a
+        return a.particle_q.numpy().copy(), a.particle_q_lo.numpy().copy()
+
+    (q1, lo1), (q2, lo2) = run(), run()
+    # CPU kernels run serially, so every atomic sum happens in the same order.
+    assert q1.tobytes() == q2.tobytes() and lo1.tobytes() == lo2.tobytes()
+
+
+# --- Checks ------------------------------------------------------------------------------
+
+
+def test_check_reports_an_inverted_element():
+    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2)
+    state = model.state()
+    x = model.rest_positions_np.copy()
+    e = 7
+    a, b, c, d = mesh.tets[e]
+    x[a] = x[b] + x[c] + x[d] - 2 * x[a]  # reflect node a through the opposite side
+    state.set_positions(x)
+    with pytest.raises(SimulationError) as info:
+        solver.check(state, step=12, time=3.5e-4)
+    err = info.value
+    assert err.step == 12 and err.time == 3.5e-4
+    assert err.element is not None and err.element <= e
+    v = np.linalg.det((x[mesh.tets[err.element, 1:]] - x[mesh.tets[err.element, 0]]).T) / 6
+    J = v / model.tet_rest_volume_np[err.element]
+    assert J <= 0
+    assert f"step 12, t = 0.00035 s: element {err.element} inverted (J = {J:.4g}). Hint:" \
+        in str(err)
+
+
+def test_check_reports_non_finite_and_runaway_nodes():
+    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2)
+    state = model.state()
+    v = np.zeros((model.node_count, 3), dtype=np.float32)
+    v[5] = [2 * solver.max_speed, 0, 0]
+    state.particle_qd.assign(v)
+    with pytest.raises(SimulationError, match="node 5 moves at") as info:
+        solver.check(state, 1, 1e-5)
+    assert info.value.node == 5
+    v[3] = [np.nan, 0, 0]
+    state.particle_qd.assign(v)
+    with pytest.raises(SimulationError, match="node 3 has a non-finite") as info:
+        solver.check(state, 1, 1e-5)
+    assert info.value.node == 3
+    solver.check(model.state(), 0, 0.0)  # the rest state passes
+
+
+# --- Loads -------------------------------------------------------------------------------
+
+
+def test_point_load_acts_at_the_material_point():
+    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2)
+    point = np.array([[7.3e-3, 1.9e-3, 3.1e-3]])
+    model.set_point_load_at(point)
+    weights = model.load_weights.numpy().astype(np.float64)
+    nodes = model.load_nodes.numpy()
+    # Reference: barycentric weights sum to 1 and reproduce the point (linear tets).
+    assert weights.sum() == pytest.approx(1.0, abs=4 * U32)
+    assert np.allclose(weights @ model.rest_positions_np[nodes], point[0], atol=1e-9)
+    control = model.control()
+    control.set_point_force([0.0, 0.0, -2e-3])
+    f = solver.compute_forces(model.state(), control, elastic=False).numpy()
+    assert np.allclose(f.sum(axis=0), [0, 0, -2e-3], atol=4 * U32 * 2e-3)
+
+
+# --- The slender cantilever against beam theory -----------------------------------------
+#
+# Reference (GEOMETRY.md, "A verification beam"): L = 106 mm free, W = 10 mm, H = 5 mm,
+# q = rho g W H, E = 2 mu0 (1 + nu), I = W H^3 / 12, G = mu0, kappa = 5/6:
+#     delta_EB = q L^4 / (8 E I),   delta_T = delta_EB + q L^2 / (2 kappa G W H)
+# (shear adds 0.27 % here). Tip deflection = mean z-displacement of the end face x = 118 mm.
+#
+# Measured with this code (relax(tol=1e-3), g = 0.005 m/s^2, nu = 0.49; cells are cubes of
+# h, min_layers = H / h), delta / delta_T; CPU seconds on one core:
+#
+#     h [mm]   layers  tets    nodal    element   (nodal relax: steps, s)
+#     5.0      1       300     0.2387   0.0291    (25k, 1)
+#     2.5      2       2304    0.5981   0.0951    (66k, 13)
+#     1.667    3       7776    0.7539   0.1800    (117k, 90)
+#     1.25     4       18240   0.8390   0.2701    (163k, 200-320; the scene default)
+#     1.0      5       35400   0.8825   -         (205k, 550)
+#
+# Nodal errors 1 - delta / delta_T: 0.402, 0.246, 0.161, 0.118; local orders
+# log(e1/e2)/log(h1/h2) = 1.21, 1.47, 1.41. A three-point fit delta = delta_0 - C h^p
+# through h = 1.667, 1.25, 1.0 gives p = 1.62 and delta_0 = 0.982 delta_T: the converged
+# 3D beam is 1.8 % stiffer than Timoshenko (the clamp also holds the root section's
+# Poisson contraction), inside the 3 % the beam check asks for. The default mesh is 16 %
+# too stiff; linear tets are stiff in bending (constant strain through few layers: at
+# nu = 0 the 2-layer mesh gives 0.646), which the nodal volume scheme does not change
+# and the element option makes far worse (volumetric locking). Deflection is linear in g
+# to 3e-4 between g = 0.0005 and 0.05 on the 2.5 mm mesh, so float32 force noise (see
+# SolverExplicit.relax) does not bias it. WARPFINGER_LONG=1 runs the three finest meshes.
+
+
+@functools.lru_cache(maxsize=None)
+def cantilever_deflection(h_mm, volumetric):
+    """Relaxed tip deflection [m] of the cantilever scene meshed at h_mm, and the scene."""
+    layers = round(5.0 / h_mm)
+    scene = load_scene("cantilever", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
+                                      f'solver.volumetric="{volumetric}"'])
+    mesh = build_mesh(scene)
+    model = build_model(scene, mesh)
+    solver = SolverExplicit(model, scene.solver)
+    state = model.state()
+    result = solver.relax(state, model.control(), tol=1e-3)
+    assert result.converged
+    tip = np.abs(model.rest_positions_np[:, 0] - scene.geometry.length) < 1e-9
+    return -np.mean(state.positions()[tip, 2] - model.rest_positions_np[tip, 2]), scene
+
+
+def beam_theory(scene):
+    g, m = scene.geometry, scene.material
+    L, W, H = g.length - scene.clamp.length, g.width, g.height
+    q = m.density * abs(scene.gravity.acceleration[2]) * W * H
+    E = 2.0 * m.mu * (1.0 + m.poisson_ratio)
+    delta_eb = q * L**4 / (8.0 * E * (W * H**3 / 12.0))
+    return delta_eb, delta_eb + q * L**2 / (2.0 * (5.0 / 6.0) * m.mu * W * H)
+
+
+@pytest.mark.slow
+def test_cantilever_nodal_converges_to_beam_theory():
+    hs = (2.5, 5.0 / 3.0)
+    deltas = [cantilever_deflection(h, "nodal") for h in hs]
+    scene = deltas[0][1]
+    delta_eb, delta_t = beam_theory(scene)
+    assert delta_eb / (scene.geometry.length - scene.clamp.length) == pytest.approx(4e-3, rel=0.1)
+    (d1, _), (d2, _) = deltas
+    e1, e2 = 1 - d1 / delta_t, 1 - d2 / delta_t
+    rate = math.log(e1 / e2) / math.log(hs[0] / hs[1])
+    # Convergence from below (linear elements are too stiff) at an order between 1 and 2:
+    # measured 1.21 here, 1.4 - 1.6 on the finer meshes of the table.
+    assert 0 < e2 < e1
+    assert 1.0 <= rate <= 2.0
+    # Richardson extrapolation from the two meshes, delta_0 = d2 + (d2 - d1) / (r^p - 1),
+    # r = h1 / h2, is a lower bound with p = 2 (the optimal order of linear elements, above
+    # every observed one) and an upper bound with p = 1; beam theory must lie between them.
+    r = hs[0] / hs[1]
+    assert d2 + (d2 - d1) / (r**2 - 1) < delta_t < d2 + (d2 - d1) / (r - 1)
+    # Regression against the table above (relax tolerance 1e-3 on the deflection).
+    assert d1 / delta_t == pytest.approx(0.5981, abs=3e-3)
+    assert d2 / delta_t == pytest.approx(0.7538, abs=3e-3)
+
+
+@pytest.mark.slow
+def test_cantilever_element_option_locks():
+    nodal, scene = cantilever_deflection(2.5, "nodal")
+    element, _ = cantilever_deflection(2.5, "element")
+    delta_t = beam_theory(scene)[1]
+    # At nu = 0.49 one volume constraint per tet (about 5 per node) locks: the element
+    # option deflects a sixth of the nodal one on the same mesh (0.095 vs 0.598 of
+    # delta_T), and its error shrinks far more slowly (0.82 at h = 1.667 mm).
+    assert element < 0.25 * nodal
+    assert element / delta_t == pytest.approx(0.0951, abs=3e-3)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("WARPFINGER_LONG"),
+                    reason="15 min on one core; set WARPFINGER_LONG=1")
+def test_cantilever_nodal_richardson_limit_matches_beam_theory():
+    hs = (5.0 / 3.0, 1.25, 1.0)
+    d = [cantilever_deflection(h, "nodal")[0] for h in hs]
+    delta_t = beam_theory(cantilever_deflection(hs[0], "nodal")[1])[1]
+    # delta(h) = delta_0 - C h^p through three meshes: solve for p, then delta_0.
+    ratio = (d[1] - d[0]) / (d[2] - d[1])
+    p = brentq(lambda p: (hs[0]**p - hs[1]**p) / (hs[1]**p - hs[2]**p) - ratio, 0.5, 4.0)
+    delta_0 = d[2] + (d[2] - d[1]) / ((hs[1] / hs[2]) ** p - 1)
+    # Measured p = 1.62, delta_0 = 0.982 delta_T (see the table above).
+    assert 1.2 < p < 2.2
+    assert delta_0 == pytest.approx(delta_t, rel=0.03)

@@ -1,0 +1,513 @@
+"""Explicit dynamics for the tetrahedral body: symplectic Euler with lumped mass.
+
+One step (``SolverExplicit.step``) is four kernel launches (kernels in
+``warpfinger.kernels.fem``): nodal volumes (pass A, nodal scheme only), element forces
+(deviatoric Yeoh + volumetric pressure, pass B), follower pressure on the cavity walls,
+and the integrator, plus a point-load launch when the model has load nodes; they are
+recorded once per state pair and replayed. Each step reads ``state_in`` and writes
+``state_out`` (the Newton signature); callers swap them.
+
+Precision: float32 throughout, with positions held as compensated sums
+``particle_q + particle_q_lo`` so that slow motion is not lost below ulp(x) and element
+edges are exact to float32 rounding of their own length. What float32 still costs: F is
+rounded to about 1e-7, so the pressure carries noise of about K 1e-7 (0.2 Pa here) and
+every node a random force of about K 1e-7 h^2 per step; with light damping this keeps
+the high modes ringing at about 1e-8 m, 1e-4 m/s (measured). Irrelevant at kPa loads,
+it is why :meth:`SolverExplicit.relax` does not rely on the max-norm residual alone.
+
+Time step: symplectic Euler is stable for dt < 2 / omega_max. ``stable_dt`` estimates it
+as ``cfl_safety * min_e l_e / c_e`` from the *current* configuration (smallest altitude
+l_e, dilatational wave speed with the Yeoh tangent shear modulus at the current I1b), so
+it follows the body as elements stretch or flatten. Measured by power iteration on the
+project's meshes, 2 / omega_max = 0.89-0.92 min l/c for the element option and 1.08-1.17
+for the nodal one, so the default safety 0.5 runs at 0.43-0.56 of the limit (the estimate
+alone, safety 1, would not be safe for the element option). ``advance`` refreshes it every
+``dt_refresh_steps`` steps: in 100 steps at dt about 1e-5 s even a strain rate of 100 /s
+changes an element's l_e / c_e by only about 10 %, well inside the factor 2 that the
+default safety 0.5 leaves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+import warp as wp
+
+from warpfinger.errors import WarpfingerError
+from warpfinger.kernels import fem
+from warpfinger.model import Control, Model, State
+
+
+class SimulationError(WarpfingerError):
+    """A run that went wrong: an inverted element, a non-finite value or a runaway node.
+
+    Attributes:
+        step: Step count at which the check failed.
+        time: Simulated time [s] at that step.
+        element: Index of the first offending tet, or None.
+        node: Index of the first offending node, or None.
+    """
+
+    def __init__(self, message: str, *, step: int, time: float, element: int | None = None,
+                 node: int | None = None):
+        super().__init__(message)
+        self.step, self.time, self.element, self.node = step, time, element, node
+
+
+@dataclass(frozen=True)
+class RelaxResult:
+    """Outcome of :meth:`SolverExplicit.relax`."""
+
+    steps: int
+    """Steps taken."""
+    residual: float
+    """Final max out-of-balance force over free components / ``reference_force`` [-]."""
+    motion: float
+    """Motion of the last window's mean displacement / size of the solution [-]: a bound
+    on the remaining displacement of the slowest mode."""
+    converged: bool
+    """Whether a convergence criterion was met within ``max_steps``."""
+    reference_force: float
+    """Reference force [N]: the largest external nodal load or initial out-of-balance force."""
+    omega: float
+    """Last estimate of the slowest remaining mode's angular frequency [rad/s]."""
+
+
+_VOLUMETRIC = {"nodal": 1, "element": 0}
+
+
+class SolverExplicit:
+    """Explicit central-difference (symplectic Euler) solver with mass-proportional damping.
+
+    Args:
+        model: The model to integrate.
+        config: A :class:`warpfinger.scene.SolverConfig` (``volumetric``, ``cfl_safety``,
+            ``damping``); None for nodal / 0.5 / no damping.
+        max_speed: Node speed [m/s] above which ``check`` reports a runaway; default the
+            dilatational wave speed at rest, sqrt((K + 4/3 mu0) / rho), which no material
+            point of a stable solution approaches.
+        contact: A :class:`warpfinger.contact.ContactPenalty` (its forces are added to
+            every force pass, its frequency to ``stable_dt``), or None for no contact.
+    """
+
+    dt_refresh_steps: int = 100
+    """``advance`` re-estimates the stable time step this often (see the module docstring)."""
+    check_steps: int = 100
+    """``advance`` runs :meth:`check` this often."""
+    relax_cfl: float = 0.7
+    """Fraction of min l_e / c_e used by :meth:`relax` (fictitious dynamics, no accuracy
+    needed; measured 2 / omega_max >= 0.89 min l_e / c_e, so omega_max dt <= 1.6 < 2)."""
+
+    def __init__(self, model: Model, config=None, *, max_speed: float | None = None,
+                 contact=None):
+        self.model = model
+        self.contact = contact
+        volumetric = getattr(config, "volumetric", "nodal")
+        if volumetric not in _VOLUMETRIC:
+            raise ValueError(f"volumetric = {volumetric!r}: must be 'nodal' or 'element'")
+        self.volumetric = volumetric
+        self.cfl_safety = float(getattr(config, "cfl_safety", 0.5))
+        self.damping = float(getattr(config, "damping", 0.0))
+        c0 = math.sqrt((model.bulk + 4.0 / 3.0 * model.mu0) / model.density)
+        self.max_speed = float(max_speed) if max_speed is not None else c0
+        d = model.device
+        self._dt_buf = wp.zeros(1, dtype=float, device=d)
+        self._bad = wp.zeros(3, dtype=wp.int32, device=d)
+        self._monitor = wp.zeros(6, dtype=float, device=d)
+        self._scratch: State | None = None
+        self._launch_cache: dict = {}
+
+    # --- forces and steps --------------------------------------------------------------
+
+    def compute_forces(self, state: State, control: Control | None = None, *,
+                       elastic: bool = True) -> wp.array:
+        """state.particle_f = elastic + pressure + point-load forces at state.particle_q [N].
+
+        Gravity and damping are not included (the integrator adds them). With
+        ``control=None`` only the elastic forces are computed.
+        """
+        self._zero_scratch(state, elastic)
+        self._force_launches(state, control, elastic, record=False)
+        if self.contact is not None and elastic:
+            self.contact.add_forces(state)
+        return state.particle_f
+
+    def _zero_scratch(self, state: State, elastic: bool) -> None:
+        state.particle_f.zero_()
+        if elastic and self.volumetric == "nodal":
+            state.node_volume.zero_()
+
+    def _force_launches(self, state, control, elastic, record):
+        """Launch (or, with ``record``, record and return) the force kernels."""
+        m = self.model
+        cmds = []
+
+        def launch(kernel, dim, inputs, outputs):
+            cmd = wp.launch(kernel, dim=dim, inputs=inputs, outputs=outputs, device=m.device,
+                            record_cmd=record)
+            if record:
+                cmds.append(cmd)
+
+        if elastic:
+            if self.volumetric == "nodal":
+                launch(fem.tet_volume_scatter_kernel, m.tet_count,
+                       [state.particle_q, state.particle_q_lo, m.tet_indices],
+                       [state.node_volume])
+            launch(fem.tet_force_kernel, m.tet_count,
+                   [state.particle_q, state.particle_q_lo, m.tet_indices, m.tet_dm_inv,
+                    m.tet_rest_volume, state.node_volume, m.node_rest_volume, m.c10, m.c20,
+                    m.c30, m.bulk, _VOLUMETRIC[self.volumetric]],
+                   [state.particle_f])
+        if control is not None:
+            if m.pressure_face_count:
+                launch(fem.pressure_force_kernel, m.pressure_face_count,
+                       [state.particle_q, state.particle_q_lo, m.pressure_faces,
+                        m.pressure_face_cavity, control.pressure], [state.particle_f])
+            if m.load_node_count:
+                launch(fem.point_load_kernel, m.load_node_count,
+                       [m.load_nodes, m.load_weights, control.point_force], [state.particle_f])
+        return cmds
+
+    def _step_launches(self, state_in: State, state_out: State, control: Control):
+        """Recorded launches of one step (replayed: a third of the Python launch cost).
+
+        Cached per (state_in, state_out, control) and rebuilt when any array they bind
+        (or the gravity, or the volumetric option) has been replaced; an entry holds
+        references to its arrays, so no identity can be reused while it lives.
+        """
+        m = self.model
+        arrays = (state_in.particle_q, state_in.particle_q_lo, state_in.particle_qd,
+                  state_in.particle_f, state_in.node_volume, state_out.particle_q,
+                  state_out.particle_q_lo, state_out.particle_qd, control.pressure,
+                  control.point_force, control.target, m.fixed_mask, m.load_nodes,
+                  m.load_weights, m.node_inv_mass, m.gravity, self.volumetric)
+        key = (id(state_in), id(state_out), id(control))
+        entry = self._launch_cache.get(key)
+        if entry is None or any(a is not b for a, b in zip(entry[0], arrays)):
+            cmds = self._force_launches(state_in, control, True, record=True)
+            integrate = wp.launch(
+                fem.integrate_kernel, dim=m.node_count,
+                inputs=[state_in.particle_q, state_in.particle_q_lo, state_in.particle_qd,
+                        state_in.particle_f, m.node_inv_mass, m.fixed_mask, control.target,
+                        m.gravity, 0.0, 0.0],
+                outputs=[state_out.particle_q, state_out.particle_q_lo,
+                         state_out.particle_qd], device=m.device, record_cmd=True)
+            entry = (arrays, cmds, integrate)
+            self._launch_cache.pop(key, None)
+            self._launch_cache[key] = entry
+            while len(self._launch_cache) > 8:
+                self._launch_cache.pop(next(iter(self._launch_cache)))
+        return entry[1], entry[2]
+
+    def step(self, state_in: State, state_out: State, control: Control, dt: float,
+             damping: float | None = None) -> None:
+        """Advance one step of ``dt`` [s] from ``state_in`` into ``state_out``.
+
+        Also leaves the forces at ``state_in`` in ``state_in.particle_f``.
+
+        Args:
+            damping: Mass-proportional damping rate alpha [1/s]; default the config's.
+        """
+        forces, integrate = self._step_launches(state_in, state_out, control)
+        self._zero_scratch(state_in, True)
+        for cmd in forces:
+            cmd.launch()
+        if self.contact is not None:
+            self.contact.add_forces(state_in)
+        integrate.set_param_by_name("damping", self.damping if damping is None else damping)
+        integrate.set_param_by_name("dt", dt)
+        integrate.launch()
+
+    # --- time step and checks ----------------------------------------------------------
+
+    def stable_dt(self, state: State) -> float:
+        """``cfl_safety * min_e l_e / c_e`` [s] in the current configuration.
+
+        l_e: smallest altitude of tet e now; c_e = sqrt((K + 4/3 mu_eff) / rho) with the
+        Yeoh tangent shear modulus mu_eff = 2 (C10 + 2 C20 a + 3 C30 a^2), a = I1b - 3.
+
+        Raises:
+            SimulationError: if no element has positive volume.
+        """
+        m = self.model
+        self._dt_buf.fill_(np.inf)
+        wp.launch(fem.stable_dt_kernel, dim=m.tet_count,
+                  inputs=[state.particle_q, m.tet_indices, m.tet_dm_inv, m.c10, m.c20, m.c30,
+                          m.bulk, m.density],
+                  outputs=[self._dt_buf], device=m.device)
+        dt = float(self._dt_buf.numpy()[0])
+        if not math.isfinite(dt):
+            raise SimulationError("no element with positive volume: cannot estimate a time "
+                                  "step", step=0, time=0.0)
+        if self.contact is not None:
+            dt = self.contact.limit_dt(state, dt)
+        return self.cfl_safety * dt
+
+    def check(self, state: State, step: int, time: float) -> None:
+        """Raise :class:`SimulationError` on an inverted tet, a non-finite or runaway node.
+
+        Args:
+            state: The state to check.
+            step, time: Where the run is, for the message [s].
+        """
+        m = self.model
+        self._bad.assign(np.array([m.tet_count, m.node_count, m.node_count], dtype=np.int32))
+        wp.launch(fem.check_nodes_kernel, dim=m.node_count,
+                  inputs=[state.particle_q, state.particle_qd, self.max_speed],
+                  outputs=[self._bad], device=m.device)
+        wp.launch(fem.check_tets_kernel, dim=m.tet_count,
+                  inputs=[state.particle_q, m.tet_indices], outputs=[self._bad], device=m.device)
+        bad_tet, bad_node, fast_node = (int(v) for v in self._bad.numpy())
+        where = f"step {step}, t = {time:.6g} s"
+        if bad_node < m.node_count:
+            raise SimulationError(
+                f"{where}: node {bad_node} has a non-finite position or velocity. Hint: the "
+                "time step is above the stability limit; lower solver.cfl_safety or use "
+                "stable_dt()", step=step, time=time, node=bad_node)
+        if bad_tet < m.tet_count:
+            J = self._tet_volume_ratio(state, bad_tet)
+            raise SimulationError(
+                f"{where}: element {bad_tet} inverted (J = {J:.4g}). Hint: the load is too "
+                "high for this mesh or the step too large; lower the pressure or "
+                "solver.cfl_safety, raise solver.damping_per_s, or refine the mesh near "
+                "the element", step=step, time=time, element=bad_tet)
+        if fast_node < m.node_count:
+            speed = float(np.linalg.norm(state.particle_qd.numpy()[fast_node]))
+            raise SimulationError(
+                f"{where}: node {fast_node} moves at {speed:.4g} m/s, above the bound "
+                f"{self.max_speed:.4g} m/s (the material's wave speed). Hint: the solution "
+                "is unstable; lower solver.cfl_safety or raise solver.damping_per_s",
+                step=step, time=time, node=fast_node)
+
+    def _tet_volume_ratio(self, state: State, e: int) -> float:
+        x = state.positions()[self.model.mesh.tets[e]]
+        v = np.linalg.det((x[1:] - x[0]).T) / 6.0
+        return float(v / self.model.tet_rest_volume_np[e])
+
+    # --- energies ----------------------------------------------------------------------
+
+    def energies(self, state: State) -> dict[str, float]:
+        """Elastic, kinetic and gravitational potential energy [J] (float64 sums).
+
+        ``elastic`` is the discrete energy whose negative gradient ``compute_forces``
+        returns (with the nodal volumetric term for the nodal scheme); ``gravity`` is
+        -sum_a m_a g . x_a, zero at the origin.
+        """
+        m = self.model
+        d = m.device
+        e_tet = wp.zeros(m.tet_count, dtype=float, device=d)
+        nodal = self.volumetric == "nodal"
+        wp.launch(fem.tet_energy_kernel, dim=m.tet_count,
+                  inputs=[state.particle_q, state.particle_q_lo, m.tet_indices, m.tet_dm_inv,
+                          m.tet_rest_volume, m.c10, m.c20, m.c30, m.bulk,
+                          _VOLUMETRIC[self.volumetric]],
+                  outputs=[e_tet], device=d)
+        elastic = float(np.sum(e_tet.numpy(), dtype=np.float64))
+        if nodal:
+            vol = wp.zeros(m.node_count, dtype=float, device=d)
+            wp.launch(fem.tet_volume_scatter_kernel, dim=m.tet_count,
+                      inputs=[state.particle_q, state.particle_q_lo, m.tet_indices],
+                      outputs=[vol], device=d)
+            e_node = wp.zeros(m.node_count, dtype=float, device=d)
+            wp.launch(fem.node_volume_energy_kernel, dim=m.node_count,
+                      inputs=[vol, m.node_rest_volume, m.bulk], outputs=[e_node], device=d)
+            elastic += float(np.sum(e_node.numpy(), dtype=np.float64))
+        e_kin = wp.zeros(m.node_count, dtype=float, device=d)
+        wp.launch(fem.kinetic_energy_kernel, dim=m.node_count,
+                  inputs=[state.particle_qd, m.node_mass], outputs=[e_kin], device=d)
+        x = state.positions()
+        g = np.array(m.gravity, dtype=np.float64)
+        return {"elastic": elastic,
+                "kinetic": float(np.sum(e_kin.numpy(), dtype=np.float64)),
+                "gravity": float(-np.sum(m.node_mass_np * (x @ g)))}
+
+    # --- drivers -----------------------------------------------------------------------
+
+    def scratch_state(self) -> State:
+        """A second state owned by the solver (for ``relax``)."""
+        if self._scratch is None:
+            self._scratch = self.model.state()
+        return self._scratch
+
+    def advance(self, state: State, other: State, control: Control, duration: float, *,
+                time: float = 0.0, step: int = 0, on_step=None) -> tuple[State, State, float, int]:
+        """Integrate for ``duration`` [s], refreshing dt and checking as documented.
+
+        Args:
+            state, other: The current state and a second one to swap with.
+            on_step: Called as ``on_step(time, control)`` before every step (set loads).
+
+        Returns:
+            (state, other, time, step) after the last step; ``state`` holds the result.
+        """
+        end = time + duration
+        dt = 0.0
+        since_dt = self.dt_refresh_steps
+        while time < end * (1.0 - 1e-12):
+            if since_dt >= self.dt_refresh_steps:
+                dt, since_dt = self.stable_dt(state), 0
+            h = min(dt, end - time)
+            if on_step is not None:
+                on_step(time, control)
+            self.step(state, other, control, h)
+            state, other = other, state
+            time, step, since_dt = time + h, step + 1, since_dt + 1
+            if step % self.check_steps == 0:
+                self.check(state, step, time)
+        self.check(state, step, time)
+        return state, other, time, step
+
+    def relax(self, state: State, control: Control, tol: float = 1e-3,
+              max_steps: int = 500_000, *, monitor_steps: int = 10,
+              check_steps: int = 1000, on_window=None) -> RelaxResult:
+        """Dynamic relaxation to static equilibrium under ``control``, in place on ``state``.
+
+        Method: viscous dynamic relaxation with adaptive critical damping. The motion is
+        integrated at ``relax_cfl`` times the altitude estimate min l_e / c_e (measured
+        2 / omega_max is 0.89-1.17 times that estimate on the project's meshes, so
+        omega_max dt <= 1.6 < 2) with mass-proportional damping alpha = 2 omega, omega
+        the estimated lowest eigenfrequency of the motion that is left. Any Rayleigh
+        quotient omega^2 = v.K v / v.M v is >= omega_1^2, and K v comes free from force
+        differences, -K v = r(x + v) - r(x) (r = f + m g, exact for a linear problem), so
+        omega is the smaller of two such quotients: of the displacement u since the
+        start (good while the load shape dominates) and of the displacement d over the
+        last window (a secant; late in the relaxation d is the slowest mode still
+        moving, whose frequency it then measures). Damping the slowest mode critically
+        makes it decay like exp(-omega_1 t); overdamping it (alpha = 2 omega_u alone, with
+        a stiff axial and a soft bending part, as the hanging finger has) would make it
+        creep at omega_1^2 / alpha instead.
+
+        Convergence is checked at the end of each window, which lasts 1 / omega:
+        converged if over the window either
+
+        * the residual max |r| over free components stayed below tol * f_ref (f_ref: the
+          larger of the largest external nodal load and the largest initial
+          out-of-balance force), or
+        * the motion of the window-mean displacement since the previous window,
+          |mean_k u - mean_(k-1) u|_M, is below tol * |x - X|_M (X the rest positions,
+          |v|_M^2 = v . M v). A critically damped mode, e ~ (1 + omega t) exp(-omega t),
+          shrinks by a factor (1 + 1 / (1 + omega t)) / e < 1/2 per window once
+          omega t > 2, so what is left of it is smaller than the last window's motion:
+          this bounds the remaining displacement of the slowest mode relative to the
+          solution (measured on the beam: true error 0.5 tol).
+
+        Why the second test, and why window means: float32 rounding of F (about 1e-7)
+        puts a random force of about K 1e-7 h^2 on every node each step, which keeps the
+        high modes ringing at about 1e-8 m (measured). For the g = 0.005 m/s^2
+        verification beam that force is ten to a hundred times the nodal weight, so
+        max |r| cannot fall to 1e-3 of the load, and the ringing is a visible part of
+        its 1e-4 m deflection; the mean over a window's samples averages the ringing
+        out while the deflection converges (measured: linear in g to 3e-4 over
+        g = 0.0005 .. 0.05).
+
+        Constrained components are first moved to ``control.target``.
+
+        Args:
+            state: Start state; holds the equilibrium on return (zero velocity).
+            control: Loads and targets, held fixed.
+            tol: Relative tolerance of both criteria.
+            max_steps: Step budget.
+            monitor_steps: Steps between monitor reductions (damping updates).
+            check_steps: Steps between :meth:`check` calls.
+            on_window: Called with a dict (steps, time, omega_u, omega_secant, residual,
+                motion) at the end of every window, for progress or diagnostics.
+
+        Returns:
+            A :class:`RelaxResult`.
+        """
+        m = self.model
+        d = m.device
+        self._apply_targets(state, control)
+        state.particle_qd.zero_()
+        r0 = wp.zeros(m.node_count, dtype=wp.vec3, device=d)
+        f_ref = 0.0
+        for elastic in (False, True):  # external load alone, then the full residual
+            self._residual(state, control, r0, elastic=elastic)
+            f_ref = max(f_ref, float(np.max(np.linalg.norm(r0.numpy(), axis=1), initial=0.0)))
+        if f_ref == 0.0:
+            return RelaxResult(0, 0.0, 0.0, True, 0.0, 0.0)
+        x_start, lo_start = wp.clone(state.particle_q), wp.clone(state.particle_q_lo)
+        x_snap, lo_snap, r_snap = wp.clone(x_start), wp.clone(lo_start), wp.clone(r0)
+        u_sum = wp.zeros(m.node_count, dtype=wp.vec3, device=d)
+        u_mean = wp.zeros(m.node_count, dtype=wp.vec3, device=d)
+        samples = 0
+        cur, nxt = state, self.scratch_state()
+        dt = self.relax_cfl / self.cfl_safety * self.stable_dt(cur)
+        alpha, omega, omega_u, omega_secant, time = 0.0, 0.0, 0.0, math.inf, 0.0
+        window_start, window_length, worst = 0.0, 0.0, 0.0
+        residual, motion, converged, steps = 1.0, math.inf, False, 0
+        mon = self._monitor
+        for steps in range(1, max_steps + 1):
+            self.step(cur, nxt, control, dt, damping=alpha)
+            if steps % monitor_steps == 0:
+                mon.zero_()
+                wp.launch(fem.relax_monitor_kernel, dim=m.node_count,
+                          inputs=[cur.particle_q, cur.particle_q_lo, m.rest_positions, x_start,
+                                  lo_start, r0, x_snap, lo_snap, r_snap, cur.particle_f,
+                                  m.node_mass, m.fixed_mask, m.gravity],
+                          outputs=[mon, u_sum], device=d)
+                samples += 1
+                k_u, m_u, r_max, k_d, m_d, m_w = (float(v) for v in mon.numpy()[:6])
+                residual = r_max / f_ref
+                worst = max(worst, residual)
+                if k_u > 0.0 and m_u > 0.0:
+                    omega_u = math.sqrt(k_u / m_u)
+                    omega = min(omega_u, omega_secant)
+                    alpha = min(2.0 * omega, 2.0 / dt)
+                if omega > 0.0 and time - window_start >= window_length:
+                    mon.zero_()
+                    wp.launch(fem.relax_window_kernel, dim=m.node_count,
+                              inputs=[u_sum, 1.0 / samples, u_mean, m.node_mass],
+                              outputs=[mon], device=d)
+                    moved, samples = float(mon.numpy()[0]), 0
+                    if window_length > 0.0:  # a full window: judge it
+                        motion = math.sqrt(moved / max(m_w, m_u, 1e-300))
+                        if on_window is not None:
+                            on_window({"steps": steps, "time": time, "omega_u": omega_u,
+                                       "omega_secant": omega_secant, "residual": worst,
+                                       "motion": motion})
+                        if worst < tol or motion < tol:
+                            converged = True
+                            residual = worst
+                            break  # cur: the state just measured
+                        if k_d > 0.0 and m_d > 0.0:
+                            omega_secant = math.sqrt(k_d / m_d)
+                    window_start, window_length, worst = time, 1.0 / omega, 0.0
+                    wp.copy(x_snap, cur.particle_q)
+                    wp.copy(lo_snap, cur.particle_q_lo)
+                    wp.launch(fem.residual_kernel, dim=m.node_count,
+                              inputs=[cur.particle_f, m.node_mass, m.fixed_mask, m.gravity],
+                              outputs=[r_snap], device=d)
+            cur, nxt = nxt, cur
+            time += dt
+            if steps % check_steps == 0:
+                self.check(cur, steps, time)
+            if steps % self.dt_refresh_steps == 0:
+                dt = self.relax_cfl / self.cfl_safety * self.stable_dt(cur)
+        if cur is not state:
+            state.assign(cur)
+        state.particle_qd.zero_()
+        self.check(state, steps, time)
+        return RelaxResult(steps, residual, motion, converged, f_ref, omega)
+
+    def _residual(self, state: State, control: Control, out: wp.array, *, elastic: bool):
+        """out = forces + m g at ``state`` with constrained components zeroed [N]."""
+        m = self.model
+        self.compute_forces(state, control, elastic=elastic)
+        wp.launch(fem.residual_kernel, dim=m.node_count,
+                  inputs=[state.particle_f, m.node_mass, m.fixed_mask, m.gravity],
+                  outputs=[out], device=m.device)
+
+    def _apply_targets(self, state: State, control: Control) -> None:
+        """Move the constrained components of ``state`` to ``control.target``."""
+        mask = self.model.fixed_mask_np
+        if not mask.any():
+            return
+        x = state.positions()
+        target = control.target.numpy().astype(np.float64)
+        for axis, bit in enumerate((1, 2, 4)):
+            held = (mask & bit) != 0
+            x[held, axis] = target[held, axis]
+        state.set_positions(x)
