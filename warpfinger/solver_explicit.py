@@ -379,21 +379,22 @@ class SolverExplicit:
         a stiff axial and a soft bending part, as the hanging finger has) would make it
         creep at omega_1^2 / alpha instead.
 
-        Convergence is checked at the end of each window, which lasts 1 / omega:
-        converged if over the window either
+        Convergence is checked at the end of each window, which lasts 1 / omega, from
+        the second window on (when the damping has followed the secant of a full
+        window): converged when the motion of the window-mean displacement since the
+        previous window, |mean_k u - mean_(k-1) u|_M, is below tol * |x - x_start|_M
+        (the displacement of this solve, at least 1e-7 of the body's size;
+        |v|_M^2 = v . M v). A critically damped mode, e ~ (1 + omega t) exp(-omega t),
+        shrinks by a factor (1 + 1 / (1 + omega t)) / e < 1/2 per window once
+        omega t > 2, so what is left of it is smaller than the last window's motion:
+        this bounds the remaining displacement of the slowest mode relative to the
+        solution (measured on the beam: true error 0.5 tol). The residual max |r| over
+        free components (relative to f_ref, the larger of the largest external nodal load
+        and the largest initial out-of-balance force) is reported but does not stop the
+        solve: a soft mode is far from equilibrium at a small residual. A solve whose
+        start is already balanced to tol of the external load returns at once.
 
-        * the residual max |r| over free components stayed below tol * f_ref (f_ref: the
-          larger of the largest external nodal load and the largest initial
-          out-of-balance force), or
-        * the motion of the window-mean displacement since the previous window,
-          |mean_k u - mean_(k-1) u|_M, is below tol * |x - X|_M (X the rest positions,
-          |v|_M^2 = v . M v). A critically damped mode, e ~ (1 + omega t) exp(-omega t),
-          shrinks by a factor (1 + 1 / (1 + omega t)) / e < 1/2 per window once
-          omega t > 2, so what is left of it is smaller than the last window's motion:
-          this bounds the remaining displacement of the slowest mode relative to the
-          solution (measured on the beam: true error 0.5 tol).
-
-        Why the second test, and why window means: float32 rounding of F (about 1e-7)
+        Why a motion test, and why window means: float32 rounding of F (about 1e-7)
         puts a random force of about K 1e-7 h^2 on every node each step, which keeps the
         high modes ringing at about 1e-8 m (measured). For the g = 0.005 m/s^2
         verification beam that force is ten to a hundred times the nodal weight, so
@@ -422,13 +423,22 @@ class SolverExplicit:
         self._apply_targets(state, control)
         state.particle_qd.zero_()
         r0 = wp.zeros(m.node_count, dtype=wp.vec3, device=d)
-        f_ref = 0.0
+        peaks = []
         for elastic in (False, True):  # external load alone, then the full residual
             self._residual(state, control, r0, elastic=elastic)
-            f_ref = max(f_ref, float(np.max(np.linalg.norm(r0.numpy(), axis=1), initial=0.0)))
-        if f_ref == 0.0:
-            return RelaxResult(0, 0.0, 0.0, True, 0.0, 0.0)
+            peaks.append(float(np.max(np.linalg.norm(r0.numpy(), axis=1), initial=0.0)))
+        f_ref = max(peaks)
+        if peaks[1] <= tol * peaks[0] or f_ref == 0.0:
+            # Already in equilibrium (e.g. a quasi-static frame whose load did not change).
+            return RelaxResult(0, peaks[1] / f_ref if f_ref else 0.0, 0.0, True, f_ref, 0.0)
         x_start, lo_start = wp.clone(state.particle_q), wp.clone(state.particle_q_lo)
+        # Motion is judged against the displacement of this solve, |x - x_start|_M, not
+        # against x - X: after settling, or from one quasi-static frame to the next, x - X
+        # is mostly what earlier solves did, and the test would pass before this one
+        # moved. The floor, 1e-7 of the body's size, is the float32 resolution of a
+        # position, below which a displacement is not resolved at all.
+        size = float(np.ptp(m.rest_positions_np, axis=0).max())
+        m_floor = float(m.node_mass_np.sum()) * (1e-7 * size) ** 2
         x_snap, lo_snap, r_snap = wp.clone(x_start), wp.clone(lo_start), wp.clone(r0)
         u_sum = wp.zeros(m.node_count, dtype=wp.vec3, device=d)
         u_mean = wp.zeros(m.node_count, dtype=wp.vec3, device=d)
@@ -437,7 +447,7 @@ class SolverExplicit:
         dt = self.relax_cfl / self.cfl_safety * self.stable_dt(cur)
         alpha, omega, omega_u, omega_secant, time = 0.0, 0.0, 0.0, math.inf, 0.0
         window_start, window_length, worst = 0.0, 0.0, 0.0
-        residual, motion, converged, steps = 1.0, math.inf, False, 0
+        residual, motion, converged, steps, judged = 1.0, math.inf, False, 0, 0
         mon = self._monitor
         for steps in range(1, max_steps + 1):
             self.step(cur, nxt, control, dt, damping=alpha)
@@ -463,12 +473,19 @@ class SolverExplicit:
                               outputs=[mon], device=d)
                     moved, samples = float(mon.numpy()[0]), 0
                     if window_length > 0.0:  # a full window: judge it
-                        motion = math.sqrt(moved / max(m_w, m_u, 1e-300))
+                        motion = math.sqrt(moved / max(m_u, m_floor))
                         if on_window is not None:
                             on_window({"steps": steps, "time": time, "omega_u": omega_u,
                                        "omega_secant": omega_secant, "residual": worst,
                                        "motion": motion})
-                        if worst < tol or motion < tol:
+                        judged += 1
+                        # Only the motion test bounds the error that is left, and only once
+                        # the damping has followed the slowest moving mode (the secant of
+                        # a full window). A small residual is not enough: a soft mode (the
+                        # finger's bending) is far from equilibrium at a force that is
+                        # small beside the stiff walls' (measured: residual 1e-3 of the
+                        # load with the tip still 35 % short of its equilibrium).
+                        if motion < tol and judged >= 2:
                             converged = True
                             residual = worst
                             break  # cur: the state just measured
