@@ -77,7 +77,9 @@ def load_run(run_dir) -> list[Case]:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunError(f"run directory '{run_dir}' not found")
-    files = sorted(p for p in run_dir.glob("*.npz") if not p.name.startswith("."))
+    # A case that blew up keeps its good frames in <case>.partial.npz: not a result.
+    files = sorted(p for p in run_dir.glob("*.npz")
+                   if not p.name.startswith(".") and not p.name.endswith(".partial.npz"))
     if not files:
         raise RunError(f"run directory '{run_dir}' holds no case (.npz) files")
     return [load_case(p) for p in files]

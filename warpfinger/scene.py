@@ -434,10 +434,37 @@ class SolverConfig:
     """Fraction of the estimated stable time step that is used."""
     damping: float = _key("damping_per_s", rule=NONNEG, default=0.0)
     """Mass-proportional damping rate alpha [1/s] (force -alpha m v)."""
-    settle: float = _key("settle_s", rule=NONNEG, default=0.5)
-    """Settling time under gravity at zero pressure before each run [s]."""
     quasi_static: bool = _key("quasi_static", bool, default=False)
     """Relax to equilibrium at each output frame instead of integrating inertia."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class ContactConfig:
+    """Self-contact of the boundary surface (``warpfinger.contact.ContactPenalty``).
+
+    A boundary vertex closer than ``thickness`` to a boundary triangle it does not touch at
+    rest is pushed away with the contact pressure kappa (thickness - d) [Pa], kappa the area
+    stiffness [Pa/m]; frictionless. Absent section: these defaults (contact on).
+    """
+
+    enabled: bool = _key("enabled", bool, default=True)
+    """Whether boundary surfaces push each other apart."""
+    thickness: float = _key("thickness_mm", scale=MM, rule=POSITIVE, default=2.0e-4)
+    """Contact thickness delta [m]: the distance at which surfaces start to push."""
+    stiffness_factor: float = _key("stiffness_factor", rule=POSITIVE, default=0.25)
+    """kappa = stiffness_factor * K / thickness (K the material's bulk modulus) [-]."""
+    area_stiffness: float | None = _key("area_stiffness_mpa_per_mm", scale=1e9,
+                                        rule=POSITIVE, default=None)
+    """kappa [Pa/m] given directly, instead of ``stiffness_factor``."""
+    exclusion: float = _key("exclusion_mm", scale=MM, rule=POSITIVE, default=5.0e-4)
+    """Vertex-triangle pairs closer than this at rest [m] never interact (the triangles
+    around a vertex, and features that touch at rest)."""
+
+    def check(self, s="contact"):
+        if self.exclusion <= self.thickness:
+            _fail(s, "exclusion_mm", _mm(self.exclusion),
+                  f"must exceed thickness_mm ({_mm(self.thickness)}): pairs that start closer "
+                  "than the thickness would push at rest")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -467,6 +494,8 @@ class Scene:
     output: OutputConfig
     data: dict = field(repr=False, compare=False)
     """The resolved TOML tables (after overrides), for saving with results."""
+    contact: ContactConfig | None = None
+    """Self-contact; None only for a Scene built by hand (loading always fills it)."""
 
     def to_toml(self) -> str:
         """The resolved scene as TOML text."""
@@ -474,8 +503,8 @@ class Scene:
 
 
 SECTIONS = ("geometry", "mesh", "material", "clamp", "gravity", "pressure", "tip_load",
-            "sensors", "solver", "output")
-OPTIONAL_SECTIONS = ("pressure", "tip_load")
+            "sensors", "solver", "contact", "output")
+OPTIONAL_SECTIONS = ("pressure", "tip_load", "contact")
 
 
 # --- Loading ----------------------------------------------------------------------------
@@ -566,6 +595,7 @@ def scene_from_dict(data: dict, *, name: str = "scene", path: Path | None = None
         "sensors": _read(SensorsConfig, data["sensors"], "sensors"),
         "solver": _read(SolverConfig, data["solver"], "solver"),
         "output": _read(OutputConfig, data["output"], "output"),
+        "contact": _read(ContactConfig, data.get("contact", {}), "contact"),
         "pressure": _read_load(data.get("pressure"), "pressure", PressureConfig,
                                RandomScheduleConfig),
         "tip_load": _read_load(data.get("tip_load"), "tip_load", TipLoadConfig,
@@ -611,6 +641,11 @@ def _check_across(p):
         raise SceneError("[pressure]: a box beam has no cavity to pressurise")
     if p["pressure"] is not None and p["tip_load"] is not None:
         raise SceneError("[pressure] and [tip_load]: a scene is driven by one of them, not both")
+    contact = p["contact"]
+    if isinstance(geo, PneuNetGeometry) and contact.enabled and contact.exclusion >= geo.gap:
+        _fail("contact", "exclusion_mm", _mm(contact.exclusion),
+              f"must be below the gap between chambers (gap_mm {_mm(geo.gap)}), or the facing "
+              "walls would never touch")
 
 
 # --- Writing ----------------------------------------------------------------------------

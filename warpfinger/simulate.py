@@ -49,6 +49,7 @@ class CaseRunner:
 
     def __init__(self, scene, mesh, *, device: str = "cpu", quasi_static: bool | None = None,
                  duration: float | None = None, stream=sys.stderr):
+        from warpfinger.contact import ContactPenalty
         from warpfinger.model import build_model
         from warpfinger.solver_explicit import SolverExplicit
 
@@ -60,11 +61,13 @@ class CaseRunner:
         if scene.tip_load is not None:
             nodes, weights = tip_face_weights(mesh)
             self.model.set_point_load(nodes, weights)
-        self.solver = SolverExplicit(self.model, scene.solver)
+        self.contact = ContactPenalty.from_config(self.model, scene.contact)
+        self.solver = SolverExplicit(self.model, scene.solver, contact=self.contact)
         self.node_mass = self.model.node_mass.numpy().astype(np.float64)
         self.gravity = np.asarray(scene.gravity.acceleration, dtype=np.float64)
         self.surface_ids, self.surface_faces = _surface_subset(mesh)
         self._dm_inv = self.model.tet_dm_inv.numpy().astype(np.float64)
+        self._settled, self._settle_result = None, None
 
     # --- loads --------------------------------------------------------------------------
 
@@ -77,6 +80,30 @@ class CaseRunner:
             control.set_pressure(value)
         return value
 
+    # --- settling ------------------------------------------------------------------------
+
+    def settle(self):
+        """Relax to equilibrium under gravity at zero load, once for all cases of a run.
+
+        Every case starts from this state (zero velocity), so the settled state and the
+        displacements measured from it are the same in every case of a run.
+
+        Raises:
+            WarpfingerError: if the relaxation does not converge within its step budget.
+        """
+        if self._settled is None:
+            state, control = self.model.state(), self.model.control()
+            self._apply(control, None, 0.0)
+            result = self.solver.relax(state, control, tol=RELAX_TOL)
+            self.solver.check(state, 0, 0.0)
+            if not result.converged:
+                raise WarpfingerError(
+                    f"settling under gravity did not converge in {result.steps} steps "
+                    f"(residual {result.residual:.3g}, motion {result.motion:.3g}); hint: try a "
+                    "coarser mesh")
+            self._settled, self._settle_result = state, result
+        return self._settle_result
+
     # --- one case -----------------------------------------------------------------------
 
     def run(self, spec: CaseSpec) -> dict:
@@ -85,16 +112,17 @@ class CaseRunner:
         a, b = model.state(), model.state()
         control = model.control()
         started = time.perf_counter()
-        self._apply(control, None, 0.0)
-        settle = solver.relax(a, control, tol=RELAX_TOL)
-        solver.check(a, 0, 0.0)
-        settled = a.positions()
+        settle = self.settle()
+        a.assign(self._settled)
+        # Rounded as the frames are stored (float32), so that frame 0 is the settled state.
+        settled = a.positions().astype(np.float32).astype(np.float64)
         rate = self.scene.output.frame_rate
         duration = spec.schedule.duration_s if self.duration is None else self.duration
         frame_count = int(math.floor(duration * rate + 1e-9)) + 1
         rec = Recording()
         stats = {"steps": 0, "settle_steps": int(settle.steps),
-                 "settle_residual": float(settle.residual), "dt_min_s": math.inf,
+                 "settle_residual": float(settle.residual),
+                 "settle_motion": float(settle.motion), "dt_min_s": math.inf,
                  "dt_max_s": 0.0, "relax_steps": 0}
         self._record(rec, a, control, 0.0, self._apply(control, spec, 0.0))
         bar = Progress(spec.name, duration, "s", stream=self.stream)
@@ -105,7 +133,13 @@ class CaseRunner:
                 t_frame = frame / rate
                 if self.quasi_static:
                     value = self._apply(control, spec, t_frame)
-                    stats["relax_steps"] += int(solver.relax(a, control, tol=RELAX_TOL).steps)
+                    result = solver.relax(a, control, tol=RELAX_TOL)
+                    stats["relax_steps"] += int(result.steps)
+                    if not result.converged:
+                        raise WarpfingerError(
+                            f"frame {frame} (t = {t_frame:g} s, load {value:g}): the "
+                            f"quasi-static solve did not converge in {result.steps} steps "
+                            f"(residual {result.residual:.3g}); hint: run it transient")
                     t = t_frame
                     solver.check(a, step, t)
                 else:
@@ -127,11 +161,23 @@ class CaseRunner:
         except WarpfingerError as exc:
             failure = exc
         stats["steps"] = step
+        stats["contact"] = self._contact_stats(a)
         stats["wall_s"] = bar.close("" if failure is None else "(failed)")
         stats["wall_s"] = time.perf_counter() - started
         arrays = self._arrays(spec, rec, settled)
         arrays["complete"] = np.bool_(failure is None)
         return {"arrays": arrays, "stats": stats, "failure": failure}
+
+    def _contact_stats(self, state) -> dict | str:
+        """What the contact did in a case, for ``summary.json``."""
+        c = self.contact
+        if c is None:
+            return "off"
+        return {"model": "penalty, vertex-triangle, frictionless",
+                "thickness_mm": c.thickness * 1e3,
+                "area_stiffness_pa_per_m": c.area_stiffness,
+                "verlet_list_builds": c.list_builds,
+                "final_pass_through_mm": c.penetration(state) * 1e3}
 
     def _record(self, rec: Recording, state, control, t: float, value: float) -> None:
         positions = state.positions()
@@ -248,6 +294,18 @@ def _json_default(value):
     raise TypeError(type(value).__name__)
 
 
+def _earlier_cases(out_dir: Path, mesh) -> dict:
+    """Cases already in ``out_dir/summary.json`` from a run on the same mesh (a second
+    ``simulate`` into one directory adds its cases to the first's)."""
+    from warpfinger.runs import load_summary
+
+    old = load_summary(out_dir)
+    if old.get("node_count") != mesh.node_count or old.get("tet_count") != mesh.tet_count:
+        return {}
+    return {name: dict(entry, command=old.get("command", ""))
+            for name, entry in old.get("cases", {}).items()}
+
+
 def _export_case(exporters, path: Path) -> None:
     from warpfinger.export_frames import case_frames, case_info
     from warpfinger.runs import load_case
@@ -272,7 +330,7 @@ def case_summary(spec: CaseSpec, result: dict) -> dict:
         "final_tip_displacement_mm": (disp[-1] * 1e3).tolist() if len(disp) else None,
         "peak_tip_displacement_mm": float(mag.max() * 1e3),
         "peak_stretch": float(arrays["peak_stretch"].max()) if len(disp) else None,
-        "contact": "not modelled",
+        "contact": stats.get("contact", "off"),
     }
     if spec.kind == "level":
         entry["level"] = spec.level
@@ -313,10 +371,10 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
                "warp_version": wp.config.version, "device": device,
                "solver": scene.solver.kind, "quasi_static": runner.quasi_static,
                "command": command, "node_count": mesh.node_count, "tet_count": mesh.tet_count,
-               "cases": {}}
+               "cases": _earlier_cases(out_dir, mesh)}
     for spec in cases:
         result = runner.run(spec)
-        summary["cases"][spec.name] = case_summary(spec, result)
+        summary["cases"][spec.name] = dict(case_summary(spec, result), command=command)
         if result["failure"] is None:
             path = write_case(out_dir, result["arrays"])
             if exporters is not None:
