@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from warpfinger.geometry import pneunet_volumes
-from warpfinger.mesh import (face_area_vectors, open_edge_count, tet_volumes, TET_FACES)
+from warpfinger.mesh import TET_FACES, face_area_vectors, open_edge_count
 from warpfinger.mesher import build_mesh
 from warpfinger.scene import load_scene, scene_from_dict
 

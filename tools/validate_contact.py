@@ -30,8 +30,8 @@ from warpfinger.model import build_model
 from warpfinger.probes import make_probes
 from warpfinger.scene import load_scene
 from warpfinger.solver_explicit import SimulationError, SolverExplicit
+from validation_md import write_section
 
-ROOT = Path(__file__).resolve().parents[1]
 RELAX_TOL = 1e-4
 CHECK_KPA = (4.0, 10.0, 19.0, 30.0)
 DEFAULT_LEVELS = (2, 4, 6, 8, 10, 13, 16, 19, 24, 30)
@@ -186,20 +186,6 @@ def case_19kpa(h_mm: float, layers: int) -> dict:
     entry = summary["cases"]["p19kPa"]
     entry["total_wall_s"] = wall
     return entry
-
-
-def write_section(name: str, body: str) -> None:
-    """Replace (or append) the section ``## name`` of VALIDATION.md."""
-    path = ROOT / "VALIDATION.md"
-    text = path.read_text() if path.exists() else "# Validation\n\nNumbers written by tools/validate_*.py.\n"
-    head = f"## {name}\n"
-    if head in text:
-        before, rest = text.split(head, 1)
-        after = rest[rest.find("\n## "):] if "\n## " in rest else ""
-        text = before + head + body + after
-    else:
-        text = text.rstrip() + "\n\n" + head + body
-    path.write_text(text.rstrip() + "\n")
 
 
 def report(args, sweeps, costs, case, command, machine) -> str:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
 import platform
 import sys
 import time
@@ -27,8 +26,8 @@ from warpfinger.model import build_model
 from warpfinger.probes import make_probes
 from warpfinger.scene import load_scene
 from warpfinger.solver_explicit import SolverExplicit
+from validation_md import write_section
 
-ROOT = Path(__file__).resolve().parents[1]
 RELAX_TOL = 1e-3
 
 
@@ -98,20 +97,6 @@ def touch_pressure(rows) -> float | None:
             f = a["min_opening_mm"] / (a["min_opening_mm"] - b["min_opening_mm"])
             return a["p_kpa"] + f * (b["p_kpa"] - a["p_kpa"])
     return None
-
-
-def write_section(name: str, body: str) -> None:
-    """Replace (or append) the section ``## name`` of VALIDATION.md."""
-    path = ROOT / "VALIDATION.md"
-    text = path.read_text() if path.exists() else "# Validation\n\nNumbers written by tools/validate_*.py.\n"
-    head = f"## {name}\n"
-    if head in text:
-        before, rest = text.split(head, 1)
-        after = rest[rest.find("\n## "):] if "\n## " in rest else ""
-        text = before + head + body + after
-    else:
-        text = text.rstrip() + "\n\n" + head + body
-    path.write_text(text.rstrip() + "\n")
 
 
 def main(argv=None) -> int:
