@@ -32,7 +32,9 @@ def bench(volumetric: str, device: str, steps: int, max_size_mm: float | None) -
         a, b = b, a
     wp.synchronize_device(device)
     start = time.perf_counter()
-    for _ in range(steps):
+    for n in range(steps):
+        if n % solver.dt_refresh_steps == 0:  # as SolverExplicit.advance does
+            dt = solver.stable_dt(a)
         solver.step(a, b, control, dt)
         a, b = b, a
     wp.synchronize_device(device)
