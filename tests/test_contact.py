@@ -360,3 +360,72 @@ def _state_at(model, x):
     state = model.state()
     state.set_positions(x)
     return state
+
+
+def _bend_angle(probes, x):
+    """Direction of the bottom centre line at the tip [deg], from +x toward -z."""
+    line = probes.read(x)[2]
+    t = line[-1] - line[-4]
+    return math.degrees(math.atan2(-t[2], t[0]))
+
+
+@pytest.mark.slow
+def test_coarse_finger_quasi_static_walls_touch_and_hold():
+    # The CI version of tools/validate_contact.py: 2 mm cells, one element through the
+    # walls; settled under gravity, then relaxed at 4 and 10 kPa (measured: the gaps
+    # close between 6 and 10 kPa on this mesh). Without contact five of the six gaps
+    # pass through by 10 kPa (measured openings down to -1.7 mm in a 0.5 s ramp).
+    from warpfinger.gaps import gap_pairs
+    from warpfinger.probes import make_probes
+
+    scene, mesh, model, contact = finger()
+    solver = SolverExplicit(model, scene.solver, contact=contact)
+    probes = make_probes(scene, mesh)
+    pairs = gap_pairs(scene.geometry, mesh.points)
+    state, control = model.state(), model.control()
+    assert solver.relax(state, control, tol=1e-4).converged
+    x0 = state.positions()
+    tip0, angle0 = probes.read(x0)[0], _bend_angle(probes, x0)
+    rows = []
+    for p in (4e3, 10e3):
+        control.set_pressure(p)
+        result = solver.relax(state, control, tol=1e-4)  # raises on an inverted element
+        x = state.positions()
+        rows.append({"converged": result.converged, "dz": (probes.read(x)[0] - tip0)[2],
+                     "angle": _bend_angle(probes, x) - angle0, "open": pairs.openings(x),
+                     "pass": contact.penetration(state),
+                     "force": np.abs(contact.forces(state)).sum()})
+    four, ten = rows
+    assert four["converged"] and ten["converged"]
+    # No wall passes through its neighbour; the pairs across each gap stay apart.
+    assert four["pass"] == 0.0 and ten["pass"] == 0.0
+    assert ten["open"].min() > 0.0
+    # At 10 kPa most gaps are closed down to the skin and the contact carries load.
+    assert np.count_nonzero(ten["open"] < 1.05 * contact.thickness) >= 4
+    assert four["force"] == 0.0 < ten["force"]
+    # Bends toward the bottom face, more at the higher pressure.
+    assert 0.0 < four["angle"] < ten["angle"] and ten["dz"] < four["dz"] < 0.0
+
+
+@pytest.mark.slow
+def test_coarse_finger_transient_ramp_to_16_kpa():
+    # A 0.16 s ramp to 16 kPa, transient, default damping: checked at 4, 10 and 16 kPa.
+    # (This one-element-thick mesh stops short of 19 kPa: the floor of the first gap is a
+    # single element across, and it folds onto the wall. 19 and 30 kPa are checked at the
+    # default resolution by tools/validate_contact.py, see VALIDATION.md.)
+    from warpfinger.probes import make_probes
+
+    scene, mesh, model, contact = finger()
+    solver = SolverExplicit(model, scene.solver, contact=contact)
+    probes = make_probes(scene, mesh)
+    a, b, control = model.state(), model.state(), model.control()
+    x0 = a.positions()
+    angle0 = _bend_angle(probes, x0)
+    ramp = lambda t, ctl: ctl.set_pressure(16e3 * min(1.0, t / 0.16))
+    t, steps, angles = 0.0, 0, []
+    for p_kpa in (4.0, 10.0, 16.0):
+        a, b, t, steps = solver.advance(a, b, control, p_kpa / 100.0 - t, time=t,
+                                        step=steps, on_step=ramp)  # checks inversion
+        assert contact.penetration(a) == 0.0
+        angles.append(_bend_angle(probes, a.positions()) - angle0)
+    assert 0.0 < angles[0] < angles[1] < angles[2]

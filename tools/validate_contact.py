@@ -18,7 +18,6 @@ import math
 from pathlib import Path
 import platform
 import sys
-import tempfile
 import time
 
 import numpy as np
@@ -130,15 +129,13 @@ def closure_pressures(rows, thickness_mm: float) -> list:
     return out
 
 
-def cost(h_mm: float, layers: int, states: dict, steps: int = 200) -> list:
-    """Step time with and without the contact pass, at rest and at the sweep's states."""
+def cost(h_mm: float, layers: int, states, steps: int = 200) -> list:
+    """Step time with and without the contact pass at ``states``, (label, p [kPa], x)."""
     scene, mesh, model, contact, solver = finger(h_mm, layers)
     plain = SolverExplicit(model, scene.solver)
     out = []
-    for p, x in sorted(states.items()):
-        if p not in (0.0, 19.0, 30.0):
-            continue
-        row = {"p_kpa": p}
+    for label, p, x in states:
+        row = {"state": label, "p_kpa": p}
         for name, s in (("with", solver), ("without", plain)):
             a, b, control = model.state(), model.state(), model.control()
             a.set_positions(x)
@@ -173,19 +170,28 @@ def cost(h_mm: float, layers: int, states: dict, steps: int = 200) -> list:
     return out
 
 
-def case_19kpa(h_mm: float, layers: int) -> dict:
-    """One 19 kPa pressurise / hold / release case through ``simulate``, contact on."""
+def case_19kpa(h_mm: float, layers: int) -> tuple[dict, list]:
+    """One 19 kPa pressurise / hold / release case (``CaseRunner``, as ``simulate`` runs it).
+
+    Returns its ``summary.json`` entry and two of its states for :func:`cost`: settled
+    (first frame) and at the end of the hold (19 kPa, walls in contact).
+    """
     from warpfinger.cases import plan_cases
-    from warpfinger.simulate import simulate
+    from warpfinger.simulate import CaseRunner, case_summary
 
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}"])
-    with tempfile.TemporaryDirectory() as tmp:
-        start = time.perf_counter()
-        summary = simulate(scene, plan_cases(scene, levels=[19e3]), tmp)
-        wall = time.perf_counter() - start
-    entry = summary["cases"]["p19kPa"]
-    entry["total_wall_s"] = wall
-    return entry
+    start = time.perf_counter()
+    runner = CaseRunner(scene, build_mesh(scene))
+    spec = plan_cases(scene, levels=[19e3])[0]
+    result = runner.run(spec)
+    entry = case_summary(spec, result)
+    entry["total_wall_s"] = time.perf_counter() - start
+    t, x = result["arrays"]["time_s"], result["arrays"]["node_points_m"].astype(np.float64)
+    hold_end = int(np.argmin(np.abs(t - (scene.pressure.ramp + scene.pressure.hold))))
+    states = [("settled", 0.0, x[0])]
+    if result["failure"] is None:
+        states.append((f"end of the 19 kPa hold (t = {t[hold_end]:.2f} s)", 19.0, x[hold_end]))
+    return entry, states
 
 
 def report(args, sweeps, costs, case, command, machine) -> str:
@@ -251,7 +257,7 @@ def report(args, sweeps, costs, case, command, machine) -> str:
                   "| share of the step | vertices in contact | list build [ms] | "
                   "stable_dt [ms] |", "|---|---|---|---|---|---|---|---|"]
         for c in costs:
-            lines.append(f"| {c['p_kpa']:g} kPa | {c['step_with_ms']:.2f} | "
+            lines.append(f"| {c['state']} | {c['step_with_ms']:.2f} | "
                          f"{c['step_without_ms']:.2f} | {c['pass_ms']:.3f} | "
                          f"{100 * c['pass_ms'] / c['step_with_ms']:.1f} % | {c['active']} | "
                          f"{c['list_build_ms']:.2f} | {c['stable_dt_ms']:.2f} |")
@@ -262,6 +268,8 @@ def report(args, sweeps, costs, case, command, machine) -> str:
                   "state is timed for a few hundred steps only (walls start to pass through)."]
     if case is not None:
         c = case["contact"] if isinstance(case.get("contact"), dict) else {}
+        case = {"dt_min_s": math.nan, "dt_max_s": math.nan, "peak_stretch": math.nan,
+                "peak_tip_displacement_mm": math.nan, **case}
         lines += ["", f"### One 19 kPa pressurise / hold / release case, h = "
                   f"{base['h_mm']:g} mm", "",
                   f"`simulate` (settle, then 0.5 s ramp, 0.5 s hold, 0.5 s release, transient, "
@@ -285,6 +293,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-case", action="store_true", help="skip the 19 kPa case")
     ap.add_argument("--no-cost", action="store_true", help="skip the cost measurement")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
+    ap.add_argument("--load", type=Path, nargs="*", default=None,
+                    help="take the sweeps from these --json files instead of running them")
     ap.add_argument("--section", default="Contact: the finger from 0 to 30 kPa")
     args = ap.parse_args(argv)
     machine = f"{platform.processor() or platform.machine()}, {platform.system()}, one core"
@@ -297,14 +307,20 @@ def main(argv=None) -> int:
             progress.append(item)
             args.json.write_text(json.dumps({"progress": progress}, indent=1))
 
-    sweeps = [sweep(h, args.layers, args.levels_kpa, log) for h in args.finger_mm]
-    costs = [] if args.no_cost else cost(args.finger_mm[0], args.layers, sweeps[0]["states"])
-    case = None if args.no_case else case_19kpa(args.finger_mm[0], args.layers)
+    if args.load:
+        sweeps = [json.loads(Path(f).read_text())["sweeps"][0] for f in args.load]
+    else:
+        sweeps = [sweep(h, args.layers, args.levels_kpa, log) for h in args.finger_mm]
+    case, states = (None, []) if args.no_case else case_19kpa(args.finger_mm[0], args.layers)
+    if not states and "states" in sweeps[0]:
+        states = [(f"{p:g} kPa equilibrium", p, x) for p, x in sorted(sweeps[0]["states"].items())
+                  if p in (0.0, 19.0, 30.0)]
+    costs = [] if args.no_cost else cost(args.finger_mm[0], args.layers, states)
     body = report(args, sweeps, costs, case, command, machine)
     write_section(args.section, body)
     if args.json:
         for s in sweeps:
-            s.pop("states")
+            s.pop("states", None)
         args.json.write_text(json.dumps({"sweeps": sweeps, "cost": costs, "case": case},
                                         indent=1, default=str))
     print(body)
