@@ -274,7 +274,8 @@ def report(args, sweeps, costs, case, command, machine) -> str:
                   f"{base['h_mm']:g} mm", "",
                   f"`simulate` (settle, then 0.5 s ramp, 0.5 s hold, 0.5 s release, transient, "
                   f"frames at 100 Hz): wall time {case['wall_s']:.0f} s, "
-                  f"{case['steps']:,} steps (dt {case['dt_min_s']:.2e} .. {case['dt_max_s']:.2e} s), "
+                  f"{case['steps']:,} steps (dt {case['dt_min_s']:.2e} .. "
+                  f"{case['dt_max_s']:.2e} s) after {case.get('settle_steps', 0):,} settle steps, "
                   f"complete {case['complete']}, peak tip displacement "
                   f"{case['peak_tip_displacement_mm']:.1f} mm, peak stretch "
                   f"{case['peak_stretch']:.2f}, Verlet list builds "
@@ -295,6 +296,8 @@ def main(argv=None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     ap.add_argument("--load", type=Path, nargs="*", default=None,
                     help="take the sweeps from these --json files instead of running them")
+    ap.add_argument("--case-cache", type=Path, default=None,
+                    help="keep the 19 kPa case's summary and states in this .npz, and reuse it")
     ap.add_argument("--section", default="Contact: the finger from 0 to 30 kPa")
     args = ap.parse_args(argv)
     machine = f"{platform.processor() or platform.machine()}, {platform.system()}, one core"
@@ -311,7 +314,18 @@ def main(argv=None) -> int:
         sweeps = [json.loads(Path(f).read_text())["sweeps"][0] for f in args.load]
     else:
         sweeps = [sweep(h, args.layers, args.levels_kpa, log) for h in args.finger_mm]
-    case, states = (None, []) if args.no_case else case_19kpa(args.finger_mm[0], args.layers)
+    case, states = None, []
+    if not args.no_case and args.case_cache is not None and args.case_cache.exists():
+        with np.load(args.case_cache) as f:
+            case = json.loads(str(f["entry"]))
+            states = [(str(label), float(p), f[f"x{i}"])
+                      for i, (label, p) in enumerate(json.loads(str(f["states"])))]
+    elif not args.no_case:
+        case, states = case_19kpa(args.finger_mm[0], args.layers)
+        if args.case_cache is not None:
+            np.savez(args.case_cache, entry=json.dumps(case, default=str),
+                     states=json.dumps([(label, p) for label, p, _ in states]),
+                     **{f"x{i}": x for i, (_, _, x) in enumerate(states)})
     if not states and "states" in sweeps[0]:
         states = [(f"{p:g} kPa equilibrium", p, x) for p, x in sorted(sweeps[0]["states"].items())
                   if p in (0.0, 19.0, 30.0)]
