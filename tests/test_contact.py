@@ -174,6 +174,30 @@ def test_nothing_touches_at_rest():
     assert contact.omega_max(state) == 0.0
 
 
+def test_verlet_lists_follow_the_motion_and_grow():
+    # One contact object follows B down in 0.05 mm steps (lists rebuilt whenever a vertex
+    # has moved skin / 2 = 0.15 mm); a fresh one, and one whose lists start one triangle
+    # long (so every build overflows and grows), must give the same forces at every stage.
+    scene, mesh, model, n_a = two_blocks(1.0e-3)
+    rng = np.random.default_rng(5)
+    jiggle = 10e-6 * rng.uniform(-1, 1, (model.node_count, 3))
+    follower = ContactPenalty(model)
+
+    class Short(ContactPenalty):
+        capacity = 1
+
+    for dz in np.arange(0.0, 0.96e-3, 0.05e-3):
+        state = model.state()
+        state.set_positions(moved(model, n_a, dz).positions() + jiggle)
+        f = follower.forces(state)
+        scale = max(np.abs(f).max(), 1e-30)
+        for fresh in (ContactPenalty(model), Short(model)):
+            # Same pairs; only the order of equally near candidates can differ.
+            assert np.allclose(fresh.forces(state), f, rtol=0, atol=8 * U32 * scale)
+    assert 3 <= follower.list_builds <= 19
+    assert np.abs(f).sum() > 1.0  # the last stage is in contact [N]
+
+
 # --- Two blocks pressed together ---------------------------------------------------------
 
 

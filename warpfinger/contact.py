@@ -170,8 +170,9 @@ class ContactPenalty:
             need = int(self._overflow.numpy()[0])
             if need == 0:
                 break
-            self._candidates = wp.zeros((self.vertex_count, max(need, 2 * self._candidates.shape[1])),
-                                        dtype=wp.int32, device=self.model.device)
+            width = max(need, 2 * self._candidates.shape[1])
+            self._candidates = wp.zeros((self.vertex_count, width), dtype=wp.int32,
+                                        device=self.model.device)
         wp.copy(self._built, self._points)
         self._move.zero_()
         self.list_builds += 1
