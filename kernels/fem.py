@@ -31,7 +31,9 @@ Volumetric term, two options (``volumetric`` = 1 nodal, 0 element):
   e1 . (e2 x e3) / 6): dv_e/dx_1 = (e2 x e3)/6, dv_e/dx_2 = (e3 x e1)/6,
   dv_e/dx_3 = (e1 x e2)/6, dv_e/dx_0 = -(their sum). About one volume constraint
   per node instead of five, so no locking. Two passes: ``tet_volume_scatter_kernel``
-  (pass A) then ``tet_force_kernel`` (pass B, fused with the deviatoric stress).
+  (pass A) then ``tet_force_kernel`` (pass B, fused with the deviatoric stress; the solver
+  runs ``tet_force_metric_kernel``, the same forces from the edges and per-tet rest
+  constants, 1.3-1.6x faster on one CPU core, see BENCHMARKS.md).
 
 Since dv_e/dx_i = V0 cof(F) Dm^-T e_i, both options share one code path: the
 volumetric force is -p_vol dv_e/dx with p_vol = U'(J_e) or pbar_e.
@@ -45,7 +47,13 @@ accurate to float32 rounding of its own length, not of the coordinates (ulp(0.1 
 
 import warp as wp
 
-from warpfinger.kernels.material import vol_energy, vol_pressure, yeoh_dev_energy, yeoh_dev_pk1
+from warpfinger.kernels.material import (
+    J_FLOOR,
+    vol_energy,
+    vol_pressure,
+    yeoh_dev_energy,
+    yeoh_dev_pk1,
+)
 
 DOF_X = wp.constant(1)
 DOF_Y = wp.constant(2)
@@ -171,6 +179,99 @@ def tet_force_kernel(
     f1 = wp.vec3(H[0, 0], H[1, 0], H[2, 0]) + s * wp.cross(e2, e3)
     f2 = wp.vec3(H[0, 1], H[1, 1], H[2, 1]) + s * wp.cross(e3, e1)
     f3 = wp.vec3(H[0, 2], H[1, 2], H[2, 2]) + s * wp.cross(e1, e2)
+    wp.atomic_add(f, i, -(f1 + f2 + f3))
+    wp.atomic_add(f, j, f1)
+    wp.atomic_add(f, k, f2)
+    wp.atomic_add(f, l, f3)
+
+
+TetMetric = wp.types.vector(length=8, dtype=wp.float32)
+"""Per-tet rest constants of ``tet_force_metric_kernel``: (M00, M11, M22, M01, M02, M12, V0,
+1 / (6 V0)) with M = Dm^-1 Dm^-T [1/m^2] (symmetric) and V0 the rest volume [m^3]."""
+
+
+@wp.func
+def j_pow_minus_two_thirds(J: float) -> float:
+    """J^(-2/3) for J > 0, without ``pow`` near J = 1.
+
+    For |d| < 1/8, d = J - 1: y0 = 1 - d/3 + 2 d^2/9 - 14 d^3/81 is the Taylor polynomial of
+    J^(-1/3) (first omitted term 35 d^4 / 243 <= 3.5e-5 relative), and one Newton step on
+    g(y) = y^-3 - J, y1 = y0 (4 - J y0^3) / 3, squares the relative error e into -2 e^2
+    (<= 2.5e-9, below float32's unit roundoff 6e-8). Elsewhere (large volume change; the
+    nearly incompressible body rarely gets there) ``pow`` is used.
+    """
+    d = J - 1.0
+    if wp.abs(d) < 0.125:
+        y = 1.0 + d * (-1.0 / 3.0 + d * (2.0 / 9.0 - d * (14.0 / 81.0)))
+        y = y * (4.0 - J * (y * y * y)) * (1.0 / 3.0)
+        return y * y
+    return wp.pow(J, -2.0 / 3.0)
+
+
+@wp.kernel
+def tet_force_metric_kernel(
+    x: wp.array(dtype=wp.vec3),
+    x_lo: wp.array(dtype=wp.vec3),
+    tets: wp.array2d(dtype=wp.int32),
+    metric: wp.array(dtype=TetMetric),
+    node_volume: wp.array(dtype=float),
+    node_inv_rest_volume: wp.array(dtype=float),
+    c10: float,
+    c20: float,
+    c30: float,
+    bulk: float,
+    volumetric: int,
+    f: wp.array(dtype=wp.vec3),
+):
+    """The forces of ``tet_force_kernel`` from the edges alone, without forming F [N].
+
+    Same energy and the same forces in exact arithmetic; fewer operations and no ``pow``.
+    With M = Dm^-1 Dm^-T and the Gram matrix of the current edges G = Ds^T Ds,
+
+        I1 = tr(F^T F) = tr(Dm^-T G Dm^-1) = <G, M>,   J = det Ds / det Dm = v6 / (6 V0),
+        V0 F Dm^-T = V0 Ds M,   V0 cof(F) Dm^-T = cof(Ds) / 6 = dv_e/dx (columns 1..3),
+
+    so that -V0 P_dev Dm^-T (with P_dev = 2 J^(-2/3) W' (F - (I1 / 3) cof(F) / J)) has the
+    columns -w V0 Ds M e_i + w I1 / (3 J) dv_e/dx_i, w = 2 J^(-2/3) W'(I1b), and the force on
+    node i = 1..3 is f_i = -w V0 (e1 M_1i + e2 M_2i + e3 M_3i) + (w I1 / (3 J) - p_vol) dv_e/dx_i,
+    f_0 = -(f_1 + f_2 + f_3). With J <= J_FLOOR the cofactor term is dropped, as in
+    ``yeoh_dev_pk1``. p_vol as in ``tet_force_kernel`` (nodal J_a = v_a / V_a, here
+    v_a * (1 / V_a)). Accuracy: as F's (edges exact, then about ten roundings per entry).
+    """
+    e = wp.tid()
+    i = tets[e, 0]
+    j = tets[e, 1]
+    k = tets[e, 2]
+    l = tets[e, 3]
+    e1 = edge(x, x_lo, i, j)
+    e2 = edge(x, x_lo, i, k)
+    e3 = edge(x, x_lo, i, l)
+    g = metric[e]
+    c1 = wp.cross(e2, e3)
+    c2 = wp.cross(e3, e1)
+    c3 = wp.cross(e1, e2)
+    J = wp.dot(e1, c1) * g[7]
+    I1 = (g[0] * wp.dot(e1, e1) + g[1] * wp.dot(e2, e2) + g[2] * wp.dot(e3, e3)
+          + 2.0 * (g[3] * wp.dot(e1, e2) + g[4] * wp.dot(e1, e3) + g[5] * wp.dot(e2, e3)))
+    Jm = j_pow_minus_two_thirds(wp.max(J, J_FLOOR))
+    a = Jm * I1 - 3.0
+    w = 2.0 * Jm * (c10 + a * (2.0 * c20 + 3.0 * c30 * a))
+    c = w * g[6]
+    cof = float(0.0)
+    if J > J_FLOOR:
+        cof = w * I1 / (3.0 * J)
+    p_vol = float(0.0)
+    if volumetric == 1:
+        p_vol = (0.25 * bulk) * ((node_volume[i] * node_inv_rest_volume[i] - 1.0)
+                                 + (node_volume[j] * node_inv_rest_volume[j] - 1.0)
+                                 + (node_volume[k] * node_inv_rest_volume[k] - 1.0)
+                                 + (node_volume[l] * node_inv_rest_volume[l] - 1.0))
+    else:
+        p_vol = vol_pressure(J, bulk)
+    s = (cof - p_vol) * (1.0 / 6.0)
+    f1 = s * c1 - c * (g[0] * e1 + g[3] * e2 + g[4] * e3)
+    f2 = s * c2 - c * (g[3] * e1 + g[1] * e2 + g[5] * e3)
+    f3 = s * c3 - c * (g[4] * e1 + g[5] * e2 + g[2] * e3)
     wp.atomic_add(f, i, -(f1 + f2 + f3))
     wp.atomic_add(f, j, f1)
     wp.atomic_add(f, k, f2)

@@ -145,3 +145,64 @@ def test_bad_input_gives_one_line(tmp_path, run_dir):
         lines = result.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("warpfinger: error:"), result.stderr
         assert fragment in lines[0], (fragment, lines[0])
+
+
+# --- --rrd: the sweep as a rerun recording --------------------------------------------------
+
+def test_rrd_holds_the_scores_and_chosen_sites_of_results_csv(run_dir, tmp_path):
+    pytest.importorskip("rerun")
+    from rerun.chunk import RrdReader
+
+    from test_export_rerun import read_rrd
+    from warpfinger.runs import load_run
+    from warpfinger.sensors import line_positions
+    from warpfinger.sweep import data_from_run
+
+    out, rrd = tmp_path / "o", tmp_path / "deep" / "sweep.rrd"
+    assert main(["sweep", str(run_dir), "--out", str(out), "--quiet", "--no-figures",
+                 "--method", "greedy,qr", "--rrd", str(rrd)]) == 0
+    rows = read_rrd(rrd, timeline="sensor_count")
+    table = read_csv(out / "results.csv")
+    # Every score in results.csv is the recording's value at its sensor count (k = 1..4),
+    # for the pooled rows of each method, protocol and target.
+    for r in table:
+        if r["method"] not in ("greedy", "qr", "paper-points"):
+            continue
+        method, k = r["method"], int(r["k"])
+        for metric, value in ((f"{r['protocol']}_r2_{r['target']}", float(r["r2"])),
+                              (f"{r['protocol']}_rmse_{r['target']}_mm", float(r["rmse_mm"]))):
+            series = dict(rows[(f"/sweep/{metric}/{method}",
+                                "Scalars:scalars")])
+            assert series[k][0] == pytest.approx(value, rel=1e-9, abs=1e-12), (metric, k)
+    # The paper's points are scored at k = 4 only: one point per series, nothing else.
+    paper = rows[("/sweep/lopo_r2_z/paper-points", "Scalars:scalars")]
+    assert [t for t, _ in paper] == [4]
+    # Chosen sites: the greedy set at each k, at the settled bottom line's positions.
+    data = data_from_run(load_run(run_dir))
+    case = load_run(run_dir)[0]
+    picked = rows[("/sweep/finger/chosen/greedy", "Points3D:positions")]
+    assert [t for t, _ in picked] == [1, 2, 3, 4]
+    greedy4 = [r for r in table if r["method"] == "greedy" and r["k"] == "4"][0]["sites"]
+    cols = [data.candidates.names.index(n) for n in greedy4.split()]
+    expect = line_positions(case["bottom_line_s_m"], case["settled_bottom_line_m"],
+                            data.candidates.x[cols])
+    np.testing.assert_allclose(np.array(picked[-1][1]), expect, atol=1e-7)  # float32 storage
+    assert len(RrdReader(rrd).blueprints()) == 1
+    assert [p.name for p in rrd.parent.iterdir()] == ["sweep.rrd"]  # no temporary left
+
+
+def test_rrd_bad_path_is_one_error_before_the_sweep(run_dir, tmp_path, capsys):
+    a_file = tmp_path / "plain"
+    a_file.write_text("x")
+    (tmp_path / "folder.rrd").mkdir()
+    cases = [(tmp_path / "sweep.txt", "must end in .rrd"),
+             (tmp_path / "folder.rrd", "is a directory"),
+             (a_file / "sweep.rrd", "is not a directory")]
+    for path, fragment in cases:
+        out = tmp_path / "out"
+        assert main(["sweep", str(run_dir), "--out", str(out), "--quiet", "--no-figures",
+                     "--rrd", str(path)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("warpfinger: error: --rrd"), err
+        assert fragment in err[0], (fragment, err[0])
+        assert not out.exists()  # refused before anything was computed or written

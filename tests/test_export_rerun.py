@@ -109,6 +109,34 @@ def test_scalar_series_match_the_case(run, recording):
     assert len(names) == 1 and names[0][0] is None  # static, once
 
 
+def test_bend_series_is_the_end_tangent_bend_of_sensors_py(run, recording):
+    # The bend plot is warpfinger.sensors' bend: the change of the angle between the
+    # bottom line's tangents at the sensor's two ends, theta(x + l/2) - theta(x - l/2).
+    from export_fixtures import FREE_BEND_RAD, coarse_finger
+
+    from warpfinger.sensors import sensor_signals as read
+
+    _, rows = recording
+    case = next(c for c in run if c.name == "p19kPa")
+    info = case_info(case)
+    bend = np.radians([v for _, v in rows[("/p19kPa/plots/bend_deg", "Scalars:scalars")]])
+    expect = read(case["bottom_line_s_m"], case["bottom_line_m"], case["settled_bottom_line_m"],
+                  info.site_x, "bend", info.sensor_length)
+    np.testing.assert_allclose(bend, expect, rtol=1e-12, atol=1e-15)
+    # Closed form on the fixture's arc (theta = -kappa (s - k) beyond the clamp edge k):
+    # a sensor wholly on the arc bends by -kappa l. The chord angle would give half that.
+    # Tangents come from centred differences on the 1 mm samples, exact in direction on a
+    # circle; interpolating between samples errs by about (kappa h)^3 / 6 < 1e-5 rad.
+    geo = coarse_finger()[0].geometry
+    fraction = case["pressure_pa"][4, 0] / 19e3
+    kappa = fraction * FREE_BEND_RAD / (geo.length - geo.fixed_length)
+    half, h = 0.5 * info.sensor_length, 1e-3
+    on_arc = (info.site_x - half >= geo.fixed_length + 2 * h) & (
+        info.site_x + half <= geo.length - 2 * h)
+    assert on_arc.sum() >= 10
+    np.testing.assert_allclose(bend[4, on_arc], -kappa * info.sensor_length, atol=1e-5)
+
+
 def test_tip_path_is_a_line_strip_of_the_tip(run, recording):
     _, rows = recording
     case = next(c for c in run if c.name == "p19kPa")

@@ -170,14 +170,15 @@ def cost(h_mm: float, layers: int, states, steps: int = 200) -> list:
     return out
 
 
-def case_19kpa(h_mm: float, layers: int) -> tuple[dict, list]:
+def case_19kpa(h_mm: float, layers: int, out_dir: Path | None = None) -> tuple[dict, list]:
     """One 19 kPa pressurise / hold / release case (``CaseRunner``, as ``simulate`` runs it).
 
     Returns its ``summary.json`` entry and two of its states for :func:`cost`: settled
-    (first frame) and at the end of the hold (19 kPa, walls in contact).
+    (first frame) and at the end of the hold (19 kPa, walls in contact). With ``out_dir``
+    the case file is written there too (``p19kPa.npz``, docs/run-format.md).
     """
     from warpfinger.cases import plan_cases
-    from warpfinger.simulate import CaseRunner, case_summary
+    from warpfinger.simulate import CaseRunner, case_summary, write_case
 
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}"])
     start = time.perf_counter()
@@ -186,12 +187,42 @@ def case_19kpa(h_mm: float, layers: int) -> tuple[dict, list]:
     result = runner.run(spec)
     entry = case_summary(spec, result)
     entry["total_wall_s"] = time.perf_counter() - start
+    if out_dir is not None and result["failure"] is None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        write_case(Path(out_dir), result["arrays"])
     t, x = result["arrays"]["time_s"], result["arrays"]["node_points_m"].astype(np.float64)
     hold_end = int(np.argmin(np.abs(t - (scene.pressure.ramp + scene.pressure.hold))))
     states = [("settled", 0.0, x[0])]
     if result["failure"] is None:
         states.append((f"end of the 19 kPa hold (t = {t[hold_end]:.2f} s)", 19.0, x[hold_end]))
     return entry, states
+
+
+def load_sweep(path: Path, layers: int) -> dict:
+    """A sweep from a ``--json`` file: the finished one, or the rows of one that was
+    stopped (its progress log; mesh and contact sizes are then rebuilt from the scene)."""
+    data = json.loads(path.read_text())
+    if "sweeps" in data:
+        return data["sweeps"][0]
+    rows = [item["row"] for item in data["progress"]]
+    h_mm = data["progress"][0]["h_mm"]
+    _, mesh, _, contact, _ = finger(h_mm, layers)
+    return {"h_mm": h_mm, "layers": layers, "tets": mesh.tet_count,
+            "surface_vertices": contact.vertex_count, "rows": rows,
+            "thickness_mm": contact.thickness * 1e3, "area_stiffness": contact.area_stiffness,
+            "wall_s": sum(r.get("wall_s", 0.0) for r in rows), "partial": True,
+            "command": data.get("command", "")}
+
+
+def save_case(path: Path, case: dict, states: list) -> None:
+    """Keep the 19 kPa case's summary entry and its cost states in ``path`` (.npz)."""
+    np.savez(path, entry=json.dumps(case, default=str),
+             states=json.dumps([(label, p) for label, p, _ in states]),
+             **{f"x{i}": x for i, (_, _, x) in enumerate(states)})
+
+
+def tag(sweep: dict) -> str:
+    return f"h {sweep['h_mm']:g} mm / {sweep['layers']} layers"
 
 
 def report(args, sweeps, costs, case, command, machine) -> str:
@@ -206,7 +237,12 @@ def report(args, sweeps, costs, case, command, machine) -> str:
              "inside the solid (winding number); min J = smallest tet volume ratio.", ""]
     for s in sweeps:
         lines += [f"### h = {s['h_mm']:g} mm, {s['layers']} elements through the walls "
-                  f"({s['tets']:,} tets, {s['surface_vertices']:,} surface vertices)", "",
+                  f"({s['tets']:,} tets, {s['surface_vertices']:,} surface vertices)", ""]
+        if s.get("command", command) != command:
+            lines += [f"Run as `{s['command']}` ({s['wall_s'] / 60:.0f} min)"
+                      + ("; stopped after the last level shown (time)." if s.get("partial")
+                         else "."), ""]
+        lines += [
                   "| p [kPa] | tip dx [mm] | tip dz [mm] | angle [deg] | min gap [mm] | "
                   "pass-through [mm] | min J | dt / dt_elastic | relax steps | wall [s] |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
@@ -221,27 +257,33 @@ def report(args, sweeps, costs, case, command, machine) -> str:
                 f"{r['dt_s'] / r['dt_elastic_s']:.2f} | {r['steps']:,}"
                 f"{'' if r['converged'] else ' (not converged)'} | {r['wall_s']:.0f} |")
         closes = closure_pressures(s["rows"], s["thickness_mm"])
+        top = max(r["p_kpa"] for r in s["rows"] if "openings_mm" in r)
         lines += ["", "Gap closure pressure (opening reaches the contact thickness), gaps 0-5 "
-                  "from the clamp: " + ", ".join("open" if c is None else f"{c:.1f} kPa"
-                                                 for c in closes) + ".", ""]
+                  "from the clamp: " + ", ".join(f"open to {top:g} kPa" if c is None
+                                                 else f"{c:.1f} kPa" for c in closes) + ".",
+                  ""]
     lines += ["### Checks", ""]
     for s in sweeps:
         ok_rows = [r for r in s["rows"] if "failure" not in r]
         for p in CHECK_KPA:
             r = next((r for r in ok_rows if r["p_kpa"] == p), None)
             if r is None:
-                lines.append(f"- h {s['h_mm']:g} mm, {p:g} kPa: not reached.")
+                lines.append(f"- {tag(s)}, {p:g} kPa: not reached.")
                 continue
-            lines.append(f"- h {s['h_mm']:g} mm, {p:g} kPa: pass-through "
+            lines.append(f"- {tag(s)}, {p:g} kPa: pass-through "
                          f"{r['pass_through_mm']:.3f} mm, min gap {min(r['openings_mm']):.3f} mm, "
                          f"min J {r['min_J']:.3f}, converged {r['converged']}.")
         angles = [r["angle_deg"] for r in ok_rows]
         mono = all(b > a for a, b in zip(angles[:-1], angles[1:]))
-        lines.append(f"- h {s['h_mm']:g} mm: bending angle increases monotonically with "
+        lines.append(f"- {tag(s)}: bending angle increases monotonically with "
                      f"pressure: {'yes' if mono else 'no'} ({angles[0]:.1f} .. {angles[-1]:.1f} "
                      "deg).")
-    if len(sweeps) >= 2:
-        a, b = sweeps[0], sweeps[1]
+    pairs = [(a, b) for i, a in enumerate(sweeps) for b in sweeps[i + 1:]
+             if a["layers"] == b["layers"] and a["h_mm"] != b["h_mm"]]
+    if not pairs:
+        lines.append("- Tip change under mesh refinement: not measured in this run.")
+    for a, b in pairs:
+        a, b = (a, b) if a["h_mm"] > b["h_mm"] else (b, a)
         for p in CHECK_KPA:
             ra = next((r for r in a["rows"] if r.get("p_kpa") == p and "tip_m" in r), None)
             rb = next((r for r in b["rows"] if r.get("p_kpa") == p and "tip_m" in r), None)
@@ -249,8 +291,9 @@ def report(args, sweeps, costs, case, command, machine) -> str:
                 change = np.linalg.norm(np.subtract(ra["tip_m"], rb["tip_m"])) / max(
                     np.linalg.norm(rb["tip_m"]), 1e-12)
                 lines.append(f"- Tip displacement change {a['h_mm']:g} mm -> {b['h_mm']:g} mm "
-                             f"at {p:g} kPa: {100 * change:.2f} % (|u| {ra['tip_mm']:.2f} vs "
-                             f"{rb['tip_mm']:.2f} mm).")
+                             f"({a['layers']} layers) at {p:g} kPa: {100 * change:.2f} % (|u| {ra['tip_mm']:.2f} vs "
+                             f"{rb['tip_mm']:.2f} mm): within 3 %: "
+                             f"{'yes' if change <= 0.03 else 'no'}.")
     if costs:
         lines += ["", f"### Cost per step, h = {base['h_mm']:g} mm", "",
                   "| state | step, contact on [ms] | step, contact off [ms] | contact pass [ms] "
@@ -294,11 +337,18 @@ def main(argv=None) -> int:
     ap.add_argument("--no-case", action="store_true", help="skip the 19 kPa case")
     ap.add_argument("--no-cost", action="store_true", help="skip the cost measurement")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
-    ap.add_argument("--load", type=Path, nargs="*", default=None,
-                    help="take the sweeps from these --json files instead of running them")
+    ap.add_argument("--load", nargs="*", default=None, metavar="FILE[:LAYERS]",
+                    help="take the sweeps from these --json files instead of running them "
+                         "(LAYERS: of a stopped run, default --layers)")
     ap.add_argument("--case-cache", type=Path, default=None,
                     help="keep the 19 kPa case's summary and states in this .npz, and reuse it")
+    ap.add_argument("--case-only", action="store_true",
+                    help="run only the 19 kPa case (with --case-cache, to reuse it later)")
+    ap.add_argument("--case-dir", type=Path, default=None,
+                    help="also write the 19 kPa case file (p19kPa.npz) into this directory")
     ap.add_argument("--section", default="Contact: the finger from 0 to 30 kPa")
+    ap.add_argument("--no-md", action="store_true",
+                    help="do not write VALIDATION.md (a partial run to --load later)")
     args = ap.parse_args(argv)
     machine = f"{platform.processor() or platform.machine()}, {platform.system()}, one core"
     command = "python tools/validate_contact.py " + " ".join(sys.argv[1:] if argv is None
@@ -308,12 +358,22 @@ def main(argv=None) -> int:
     def log(item):
         if args.json:
             progress.append(item)
-            args.json.write_text(json.dumps({"progress": progress}, indent=1))
+            args.json.write_text(json.dumps({"progress": progress, "command": command},
+                                            indent=1))
 
+    if args.case_only:
+        case, states = case_19kpa(args.finger_mm[0], args.layers, args.case_dir)
+        if args.case_cache is not None:
+            save_case(args.case_cache, case, states)
+        print(json.dumps(case, indent=1, default=str))
+        return 0
     if args.load:
-        sweeps = [json.loads(Path(f).read_text())["sweeps"][0] for f in args.load]
+        sweeps = [load_sweep(Path(f.rpartition(":")[0] if ":" in f else f),
+                             int(f.rpartition(":")[2]) if ":" in f else args.layers)
+                  for f in args.load]
     else:
-        sweeps = [sweep(h, args.layers, args.levels_kpa, log) for h in args.finger_mm]
+        sweeps = [dict(sweep(h, args.layers, args.levels_kpa, log), command=command)
+                  for h in args.finger_mm]
     case, states = None, []
     if not args.no_case and args.case_cache is not None and args.case_cache.exists():
         with np.load(args.case_cache) as f:
@@ -321,17 +381,16 @@ def main(argv=None) -> int:
             states = [(str(label), float(p), f[f"x{i}"])
                       for i, (label, p) in enumerate(json.loads(str(f["states"])))]
     elif not args.no_case:
-        case, states = case_19kpa(args.finger_mm[0], args.layers)
+        case, states = case_19kpa(args.finger_mm[0], args.layers, args.case_dir)
         if args.case_cache is not None:
-            np.savez(args.case_cache, entry=json.dumps(case, default=str),
-                     states=json.dumps([(label, p) for label, p, _ in states]),
-                     **{f"x{i}": x for i, (_, _, x) in enumerate(states)})
+            save_case(args.case_cache, case, states)
     if not states and "states" in sweeps[0]:
         states = [(f"{p:g} kPa equilibrium", p, x) for p, x in sorted(sweeps[0]["states"].items())
                   if p in (0.0, 19.0, 30.0)]
     costs = [] if args.no_cost else cost(args.finger_mm[0], args.layers, states)
     body = report(args, sweeps, costs, case, command, machine)
-    write_section(args.section, body)
+    if not args.no_md:
+        write_section(args.section, body)
     if args.json:
         for s in sweeps:
             s.pop("states", None)

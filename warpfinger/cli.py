@@ -52,6 +52,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "warpfinger.cli_simulate",
     "warpfinger.cli_export",
     "warpfinger.cli_sweep",
+    "warpfinger.cli_reproduce",
 )
 
 

@@ -26,7 +26,7 @@ def register(sub) -> None:
                         "multi-step schedule")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the random schedule (default: the scene's)")
-    p.add_argument("--solver", default=None, choices=("explicit",),
+    p.add_argument("--solver", default=None, choices=("explicit", "xpbd"),
                    help="solver (default: the scene's [solver] kind)")
     p.add_argument("--quasi-static", action="store_true",
                    help="relax to equilibrium at every frame instead of integrating inertia")
@@ -34,6 +34,9 @@ def register(sub) -> None:
                    help="simulated time after settling (default: the schedule's length)")
     p.add_argument("--device", default=None,
                    help="Warp device, cpu or cuda:N (default: the scene's [solver] device)")
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
+                   help="cases run side by side in N worker processes (default: min(cases, "
+                        "CPU cores)); results are bit for bit those of --jobs 1")
     p.add_argument("--max-size-mm", type=float, default=None, metavar="H",
                    help="mesh grid spacing [mm] (default: the scene's)")
     p.add_argument("--out", default=None, metavar="DIR",
@@ -66,6 +69,8 @@ def cmd_simulate(args) -> int:
     if args.duration_s is not None and not (math.isfinite(args.duration_s)
                                             and args.duration_s > 0):
         raise WarpfingerError(f"--duration-s {args.duration_s}: must be a positive number")
+    if args.jobs is not None and args.jobs < 1:
+        raise WarpfingerError(f"--jobs {args.jobs}: must be at least 1")
     load, _ = driving_load(scene)
     levels = None
     if args.pressure_kpa is not None:
@@ -86,7 +91,7 @@ def cmd_simulate(args) -> int:
     with open_exporters(args, [c.name for c in cases]) as exporters:
         summary = simulate(scene, cases, out, device=device,
                            quasi_static=True if args.quasi_static else None,
-                           duration=args.duration_s, exporters=exporters,
+                           duration=args.duration_s, exporters=exporters, jobs=args.jobs,
                            command=shlex.join(["warpfinger", *sys.argv[1:]]))
         written = exporters.close()
     for name, case in summary["cases"].items():

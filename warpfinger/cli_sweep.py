@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from pathlib import Path
 
@@ -99,6 +100,9 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output folder (default: RUN_DIR/sweep)%(default).0s")
+    p.add_argument("--rrd", default=None, metavar="FILE.rrd",
+                   help="also write the scores against sensor count and the chosen sites as "
+                        "a rerun recording%(default).0s")
     _search_args(p)
     p.set_defaults(run=cmd_sweep)
 
@@ -136,12 +140,35 @@ def _sweep_options(args, data) -> dict:
                 stream=None if args.quiet else sys.stderr)
 
 
-def _finish(args, data, out: Path, extra: dict) -> int:
+def _rrd_target(text: str) -> Path:
+    """The ``--rrd`` path, checked before the sweep runs: one clear error if unusable."""
+    from warpfinger.export_rerun import check_rrd_path
+
+    path = check_rrd_path(text)
+    folder = path.parent
+    while not folder.exists():
+        folder = folder.parent
+    if not folder.is_dir():
+        raise SweepArgumentError(f"--rrd {text}: {folder} is not a directory")
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise SweepArgumentError(f"--rrd {text}: cannot write into {folder}")
+    return path
+
+
+def _finish(args, data, out: Path, extra: dict, rrd=None) -> int:
+    """Run the sweep, write its report (and, with ``rrd = (path, case)``, the recording)."""
     from warpfinger.sweep import run_sweep
     from warpfinger.sweep_report import write_report
 
     result = run_sweep(data, **_sweep_options(args, data))
     paths = write_report(result, out, extra=extra, figures=not args.no_figures)
+    if rrd is not None:
+        from warpfinger.export_rerun import log_sweep_result
+
+        try:
+            paths.append(log_sweep_result(rrd[0], result, rrd[1]))
+        except OSError as exc:
+            raise SweepArgumentError(f"--rrd {rrd[0]}: {exc.strerror or exc}") from None
     best = result.best()
     names = ", ".join(data.candidates.names[c] for c in best.subset)
     r2 = best.scores[result.select_by].r2[0]
@@ -156,6 +183,7 @@ def cmd_sweep(args) -> int:
     from warpfinger.runs import load_run
     from warpfinger.sweep import data_from_run
 
+    rrd = None if args.rrd is None else _rrd_target(args.rrd)
     cases = load_run(args.run_dir)
     unit, factor = DISPLAY_UNITS[args.sensor]
     for flag, value in (("--noise-std", args.noise_std), ("--quantum", args.quantum)):
@@ -175,7 +203,7 @@ def cmd_sweep(args) -> int:
         noise_std=args.noise_std * factor, quantum=args.quantum * factor, seed=args.seed)
     out = Path(args.out) if args.out else Path(args.run_dir) / "sweep"
     extra = {"run_dir": str(args.run_dir), "command": " ".join(["warpfinger"] + sys.argv[1:])}
-    return _finish(args, data, out, extra)
+    return _finish(args, data, out, extra, None if rrd is None else (rrd, cases[0]))
 
 
 def cmd_sweep_measured(args) -> int:

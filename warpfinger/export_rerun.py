@@ -475,6 +475,45 @@ def log_sweep(rrd_path=None, *, sensor_counts, metrics: Mapping[str, Mapping[str
     return sinks.close()
 
 
+def log_sweep_result(rrd_path, result, case) -> Path:
+    """Write a finished ``warpfinger sweep`` (a :class:`~warpfinger.sweep.SweepResult`) to
+    an ``.rrd`` with :func:`log_sweep`, drawn on the settled shape of ``case``.
+
+    Metrics, per protocol p and target t: ``<p>_r2_<t>`` (pooled R^2 [-]) and
+    ``<p>_rmse_<t>_mm`` (pooled RMSE [mm]); a method's value is NaN at the counts it has
+    no set for (the paper's points exist for k = 4 only). Sites: every candidate column
+    at its settled position on the bottom centre line, labelled as in ``results.csv``.
+
+    Args:
+        rrd_path: The ``.rrd`` to write (atomically).
+        result: The sweep's result.
+        case: A :class:`~warpfinger.runs.Case` of the swept run (surface and bottom line).
+    """
+    from warpfinger.sensors import line_positions
+
+    data = result.data
+    counts = sorted({s.k for s in result.sets})
+    counts = list(range(1, max(counts) + 1))
+    scored = tuple(result.protocols) + (
+        (result.select_by,) if result.select_by not in result.protocols else ())
+    metrics, chosen = {}, {}
+    for s in result.sets:
+        per = metrics.setdefault(s.method, {})
+        picks = chosen.setdefault(s.method, [None] * len(counts))
+        picks[s.k - 1] = list(s.subset)
+        for p in scored:
+            for t, name in enumerate(data.target_names):
+                for key, value in ((f"{p}_r2_{name}", s.scores[p].r2[0, t]),
+                                   (f"{p}_rmse_{name}_mm", s.scores[p].rmse[0, t] * 1e3)):
+                    per.setdefault(key, np.full(len(counts), np.nan))[s.k - 1] = value
+    sites = line_positions(case["bottom_line_s_m"], case["settled_bottom_line_m"],
+                           data.candidates.x)
+    return log_sweep(rrd_path, sensor_counts=counts, metrics=metrics, site_positions_m=sites,
+                     chosen_sites=chosen, surface_points_m=case["surface_points_m"][0],
+                     surface_faces=case["surface_faces"],
+                     site_labels=list(data.candidates.names))
+
+
 def _check_sweep(counts, metrics, sites, chosen, surface, faces) -> None:
     n = len(counts)
     if counts.ndim != 1 or n == 0 or not np.issubdtype(counts.dtype, np.integer) \

@@ -436,6 +436,11 @@ class SolverConfig:
     """Mass-proportional damping rate alpha [1/s] (force -alpha m v)."""
     quasi_static: bool = _key("quasi_static", bool, default=False)
     """Relax to equilibrium at each output frame instead of integrating inertia."""
+    xpbd_iterations: int = _key("xpbd_iterations", int, rule=AT_LEAST_ONE, default=2)
+    """XPBD (``kind = "xpbd"``): Gauss-Seidel sweeps over all constraints per substep."""
+    xpbd_substeps: int = _key("xpbd_substeps_per_frame", int, rule=NONNEG, default=0)
+    """XPBD: substeps per output frame; 0 for the fewest that keep the substep below
+    ``cfl_safety`` times the shear-wave limit (``SolverXPBD.stable_dt``)."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -468,6 +473,30 @@ class ContactConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class SubstrateConfig:
+    """Bend-sensor films on the bottom face (``warpfinger.substrate.SubstrateStrip``).
+
+    Each film is ``sensors.length_mm`` long, centred on the bottom centre line at a site,
+    and acts through its axial stiffness E t w (an inextensible layer). Absent section:
+    these defaults (off).
+    """
+
+    enabled: bool = _key("enabled", bool, default=False)
+    """Whether the films are bonded to the bottom face."""
+    thickness: float = _key("thickness_mm", scale=MM, rule=POSITIVE, default=1.5e-4)
+    """Film thickness t [m] (polyester, 0.1-0.2 mm)."""
+    youngs_modulus: float = _key("youngs_modulus_gpa", scale=1e9, rule=POSITIVE, default=4.0e9)
+    """Film Young's modulus E [Pa] (polyester, about 4 GPa)."""
+    width: float = _key("width_mm", scale=MM, rule=POSITIVE, default=6.0e-3)
+    """Film width w [m] across the finger (assumed: the paper gives none)."""
+    centres: tuple | None = _key("centres_mm", "floats", scale=MM, rule=POSITIVE, default=None)
+    """Rest x of the films' centres [m]; default the paper's points 2-5."""
+    stiffness_scale: float = _key("stiffness_scale", rule=FRACTION, default=0.05)
+    """Factor on E t w, for the time step [-]: 1 is the film as given (dt x 0.06 on the
+    default mesh); 0.05 keeps it 100 times the silicone under it (dt x 0.27)."""
+
+
+@dataclass(frozen=True, kw_only=True)
 class OutputConfig:
     frame_rate: float = _key("frame_rate_hz", rule=POSITIVE)
     """Output frames per simulated second [Hz]."""
@@ -496,6 +525,8 @@ class Scene:
     """The resolved TOML tables (after overrides), for saving with results."""
     contact: ContactConfig | None = None
     """Self-contact; None only for a Scene built by hand (loading always fills it)."""
+    substrate: SubstrateConfig | None = None
+    """Sensor films; None only for a Scene built by hand (loading always fills it)."""
 
     def to_toml(self) -> str:
         """The resolved scene as TOML text."""
@@ -503,8 +534,8 @@ class Scene:
 
 
 SECTIONS = ("geometry", "mesh", "material", "clamp", "gravity", "pressure", "tip_load",
-            "sensors", "solver", "contact", "output")
-OPTIONAL_SECTIONS = ("pressure", "tip_load", "contact")
+            "sensors", "solver", "contact", "substrate", "output")
+OPTIONAL_SECTIONS = ("pressure", "tip_load", "contact", "substrate")
 
 
 # --- Loading ----------------------------------------------------------------------------
@@ -596,6 +627,7 @@ def scene_from_dict(data: dict, *, name: str = "scene", path: Path | None = None
         "solver": _read(SolverConfig, data["solver"], "solver"),
         "output": _read(OutputConfig, data["output"], "output"),
         "contact": _read(ContactConfig, data.get("contact", {}), "contact"),
+        "substrate": _read(SubstrateConfig, data.get("substrate", {}), "substrate"),
         "pressure": _read_load(data.get("pressure"), "pressure", PressureConfig,
                                RandomScheduleConfig),
         "tip_load": _read_load(data.get("tip_load"), "tip_load", TipLoadConfig,

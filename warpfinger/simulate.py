@@ -52,6 +52,7 @@ class CaseRunner:
         from warpfinger.contact import ContactPenalty
         from warpfinger.model import build_model
         from warpfinger.solver_explicit import SolverExplicit
+        from warpfinger.substrate import SubstrateStrip
 
         self.scene, self.mesh = scene, mesh
         self.quasi_static = scene.solver.quasi_static if quasi_static is None else quasi_static
@@ -62,7 +63,17 @@ class CaseRunner:
             nodes, weights = tip_face_weights(mesh)
             self.model.set_point_load(nodes, weights)
         self.contact = ContactPenalty.from_config(self.model, scene.contact)
-        self.solver = SolverExplicit(self.model, scene.solver, contact=self.contact)
+        self.substrate = SubstrateStrip.from_scene(self.model, scene)
+        if self.substrate is not None and scene.solver.kind != "explicit":
+            raise WarpfingerError(f"[substrate] enabled = true: the {scene.solver.kind} solver "
+                                  "has no substrate; use solver.kind = 'explicit'")
+        if scene.solver.kind == "xpbd":
+            from warpfinger.solver_xpbd import SolverXPBD
+
+            self.solver = SolverXPBD(self.model, scene.solver, contact=self.contact)
+        else:
+            self.solver = SolverExplicit(self.model, scene.solver, contact=self.contact,
+                                         substrate=self.substrate)
         self.node_mass = self.model.node_mass.numpy().astype(np.float64)
         self.gravity = np.asarray(scene.gravity.acceleration, dtype=np.float64)
         self.surface_ids, self.surface_faces = _surface_subset(mesh)
@@ -75,10 +86,26 @@ class CaseRunner:
         value = 0.0 if spec is None else float(spec.schedule.value(t))
         if spec is not None and spec.load == "tip_load":
             d = np.asarray(self.scene.tip_load.direction, dtype=np.float64)
-            control.set_point_force(value * d / np.linalg.norm(d))
+            self._write(control.point_force, control.set_point_force,
+                        (value * d / np.linalg.norm(d)).reshape(1, 3))
         elif self.model.cavity_count:
-            control.set_pressure(value)
+            self._write(control.pressure, control.set_pressure, value)
         return value
+
+    def _write(self, array, setter, value) -> None:
+        """``setter(value)``; on the CPU through a cached view of ``array``'s memory: the
+        same float32 rounding (NumPy's cast), without a temporary array per step (measured
+        0.25 us against 140 us, once per step)."""
+        if not array.device.is_cpu:
+            setter(value)
+            return
+        views = self.__dict__.setdefault("_host_views", {})
+        entry = views.get(id(array))
+        if entry is None or entry[0] is not array:
+            if len(views) > 8:
+                views.clear()
+            entry = views[id(array)] = (array, array.numpy())
+        entry[1][...] = value
 
     # --- settling ------------------------------------------------------------------------
 
@@ -143,7 +170,10 @@ class CaseRunner:
                     t = t_frame
                     solver.check(a, step, t)
                 else:
-                    n_sub = max(1, math.ceil((t_frame - t) / solver.stable_dt(a)))
+                    if hasattr(solver, "frame_substeps"):  # XPBD: the documented choice
+                        n_sub = solver.frame_substeps(a, t_frame - t)
+                    else:
+                        n_sub = max(1, math.ceil((t_frame - t) / solver.stable_dt(a)))
                     dt = (t_frame - t) / n_sub
                     stats["dt_min_s"] = min(stats["dt_min_s"], dt)
                     stats["dt_max_s"] = max(stats["dt_max_s"], dt)
@@ -343,13 +373,18 @@ def case_summary(spec: CaseSpec, result: dict) -> dict:
 
 def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
              quasi_static: bool | None = None, duration: float | None = None,
-             mesh=None, command: str = "", stream=sys.stderr, exporters=None) -> dict:
+             mesh=None, command: str = "", stream=sys.stderr, exporters=None,
+             jobs: int | None = 1) -> dict:
     """Simulate ``cases`` of ``scene`` and write ``out_dir/<case>.npz`` and ``summary.json``.
 
     Args:
         exporters: A :class:`warpfinger.cli_export.Exporters` (USD, rerun, ParaView); each
             finished case is written to them from its saved file, exactly as
             ``warpfinger export`` would.
+        jobs: Worker processes running cases side by side (None: min(cases, CPU cores)).
+            The settled state is computed once here and handed to every worker, so each
+            case's arrays are bit for bit those of ``jobs=1``; files, exports and the
+            summary are still written in case order.
 
     Returns:
         The summary (also written to ``summary.json`` after every case).
@@ -362,6 +397,7 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
     from warpfinger import __version__
     from warpfinger.mesher import build_mesh
 
+    job_count = _job_count(jobs, len(cases))
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     mesh = build_mesh(scene) if mesh is None else mesh
@@ -372,8 +408,7 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
                "solver": scene.solver.kind, "quasi_static": runner.quasi_static,
                "command": command, "node_count": mesh.node_count, "tet_count": mesh.tet_count,
                "cases": _earlier_cases(out_dir, mesh)}
-    for spec in cases:
-        result = runner.run(spec)
+    for spec, result in _case_results(runner, cases, job_count, stream):
         summary["cases"][spec.name] = dict(case_summary(spec, result), command=command)
         if result["failure"] is None:
             path = write_case(out_dir, result["arrays"])
@@ -385,3 +420,99 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
         if result["failure"] is not None:
             raise result["failure"]
     return summary
+
+
+# --- cases side by side in worker processes ------------------------------------------------
+
+
+def _job_count(jobs: int | None, case_count: int) -> int:
+    """Worker count: ``jobs``, or min(cases, usable CPU cores) for None; at least 1."""
+    if jobs is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+        return max(1, min(case_count, cores))
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise WarpfingerError(f"jobs = {jobs!r}: must be a positive whole number")
+    return min(jobs, max(case_count, 1))
+
+
+def _case_results(runner: CaseRunner, cases: list[CaseSpec], jobs: int, stream):
+    """Yield (spec, result) in case order, from this process or from ``jobs`` workers."""
+    if jobs <= 1:
+        for spec in cases:
+            yield spec, runner.run(spec)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    runner.settle()   # once, here: every worker starts from these very bits
+    settled = {name: getattr(runner._settled, name).numpy() for name in _STATE_ARRAYS}
+    init = (runner.scene, runner.mesh, str(runner.model.device), runner.quasi_static,
+            runner.duration, stream is not None, settled, runner._settle_result)
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_init, initargs=init)
+    try:
+        futures = [pool.submit(_worker_run, spec) for spec in cases]
+        for spec, future in zip(cases, futures):
+            result = future.result()
+            result["failure"] = _rebuild_failure(result["failure"])
+            yield spec, result
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+_STATE_ARRAYS = ("particle_q", "particle_q_lo", "particle_qd", "particle_f", "node_volume")
+_worker_runner: CaseRunner | None = None
+
+
+class _LineStream:
+    """Progress for a worker: line by line (no terminal redraws mixing with other workers)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def isatty(self) -> bool:
+        return False
+
+    def write(self, text: str) -> None:
+        self._stream.write(text)
+
+    def flush(self) -> None:
+        self._stream.flush()
+
+
+def _worker_init(scene, mesh, device, quasi_static, duration, show_progress, settled,
+                 settle_result) -> None:
+    """Build this worker's runner and give it the parent's settled state."""
+    global _worker_runner
+    import warp as wp
+
+    wp.config.quiet = True
+    runner = CaseRunner(scene, mesh, device=device, quasi_static=quasi_static,
+                        duration=duration, stream=_LineStream(sys.stderr) if show_progress
+                        else None)
+    state = runner.model.state()
+    for name in _STATE_ARRAYS:
+        getattr(state, name).assign(settled[name])
+    runner._settled, runner._settle_result = state, settle_result
+    _worker_runner = runner
+
+
+def _worker_run(spec: CaseSpec) -> dict:
+    """Run one case in a worker; its failure travels as (class, message, attributes)."""
+    result = _worker_runner.run(spec)
+    exc = result["failure"]
+    if exc is not None:
+        result["failure"] = (type(exc), str(exc), dict(vars(exc)))
+    return result
+
+
+def _rebuild_failure(failure):
+    """The exception a worker reported, rebuilt with its message and attributes."""
+    if failure is None:
+        return None
+    cls, message, attrs = failure
+    exc = cls.__new__(cls)
+    Exception.__init__(exc, message)
+    exc.__dict__.update(attrs)
+    return exc

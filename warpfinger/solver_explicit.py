@@ -2,10 +2,11 @@
 
 One step (``SolverExplicit.step``) is four kernel launches (kernels in
 ``warpfinger.kernels.fem``): nodal volumes (pass A, nodal scheme only), element forces
-(deviatoric Yeoh + volumetric pressure, pass B), follower pressure on the cavity walls,
-and the integrator, plus a point-load launch when the model has load nodes; they are
-recorded once per state pair and replayed. Each step reads ``state_in`` and writes
-``state_out`` (the Newton signature); callers swap them.
+(deviatoric Yeoh + volumetric pressure, pass B: ``tet_force_metric_kernel``, which reads
+per-tet rest constants M = Dm^-1 Dm^-T, V0 from ``tet_metric`` and never forms F), follower
+pressure on the cavity walls, and the integrator, plus a point-load launch when the model
+has load nodes; they are recorded once per state pair and replayed. Each step reads
+``state_in`` and writes ``state_out`` (the Newton signature); callers swap them.
 
 Precision: float32 throughout, with positions held as compensated sums
 ``particle_q + particle_q_lo`` so that slow motion is not lost below ulp(x) and element
@@ -78,6 +79,22 @@ class RelaxResult:
 _VOLUMETRIC = {"nodal": 1, "element": 0}
 
 
+def tet_metric(model: Model) -> np.ndarray:
+    """Rest constants of ``fem.tet_force_metric_kernel``, shape (tet_count, 8), float32.
+
+    (M00, M11, M22, M01, M02, M12, V0, 1 / (6 V0)) with M = Dm^-1 Dm^-T [1/m^2] and V0 [m^3],
+    computed in float64 from the float32-rounded rest positions (as ``build_model`` does).
+    """
+    x = model.rest_positions_np[model.mesh.tets]
+    dm = np.swapaxes(x[:, 1:] - x[:, :1], 1, 2)
+    inv = np.linalg.inv(dm)
+    M = inv @ np.swapaxes(inv, 1, 2)
+    v6 = np.linalg.det(dm)
+    out = np.stack([M[:, 0, 0], M[:, 1, 1], M[:, 2, 2], M[:, 0, 1], M[:, 0, 2], M[:, 1, 2],
+                    v6 / 6.0, 1.0 / v6], axis=1)
+    return out.astype(np.float32).reshape(-1, 8)
+
+
 class SolverExplicit:
     """Explicit central-difference (symplectic Euler) solver with mass-proportional damping.
 
@@ -90,6 +107,7 @@ class SolverExplicit:
             point of a stable solution approaches.
         contact: A :class:`warpfinger.contact.ContactPenalty` (its forces are added to
             every force pass, its frequency to ``stable_dt``), or None for no contact.
+        substrate: A :class:`warpfinger.substrate.SubstrateStrip` (the same way), or None.
     """
 
     dt_refresh_steps: int = 100
@@ -101,9 +119,10 @@ class SolverExplicit:
     needed; measured 2 / omega_max >= 0.89 min l_e / c_e, so omega_max dt <= 1.6 < 2)."""
 
     def __init__(self, model: Model, config=None, *, max_speed: float | None = None,
-                 contact=None):
+                 contact=None, substrate=None):
         self.model = model
         self.contact = contact
+        self.substrate = substrate
         volumetric = getattr(config, "volumetric", "nodal")
         if volumetric not in _VOLUMETRIC:
             raise ValueError(f"volumetric = {volumetric!r}: must be 'nodal' or 'element'")
@@ -118,6 +137,10 @@ class SolverExplicit:
         self._monitor = wp.zeros(6, dtype=float, device=d)
         self._scratch: State | None = None
         self._launch_cache: dict = {}
+        self._metric = wp.array(tet_metric(model), dtype=fem.TetMetric, device=d)
+        self._node_inv_rest_volume = wp.array(
+            (1.0 / model.node_rest_volume.numpy().astype(np.float64)).astype(np.float32),
+            dtype=float, device=d)
 
     # --- forces and steps --------------------------------------------------------------
 
@@ -132,6 +155,8 @@ class SolverExplicit:
         self._force_launches(state, control, elastic, record=False)
         if self.contact is not None and elastic:
             self.contact.add_forces(state)
+        if self.substrate is not None and elastic:
+            self.substrate.add_forces(state)
         return state.particle_f
 
     def _zero_scratch(self, state: State, elastic: bool) -> None:
@@ -155,10 +180,10 @@ class SolverExplicit:
                 launch(fem.tet_volume_scatter_kernel, m.tet_count,
                        [state.particle_q, state.particle_q_lo, m.tet_indices],
                        [state.node_volume])
-            launch(fem.tet_force_kernel, m.tet_count,
-                   [state.particle_q, state.particle_q_lo, m.tet_indices, m.tet_dm_inv,
-                    m.tet_rest_volume, state.node_volume, m.node_rest_volume, m.c10, m.c20,
-                    m.c30, m.bulk, _VOLUMETRIC[self.volumetric]],
+            launch(fem.tet_force_metric_kernel, m.tet_count,
+                   [state.particle_q, state.particle_q_lo, m.tet_indices, self._metric,
+                    state.node_volume, self._node_inv_rest_volume, m.c10, m.c20, m.c30,
+                    m.bulk, _VOLUMETRIC[self.volumetric]],
                    [state.particle_f])
         if control is not None:
             if m.pressure_face_count:
@@ -216,6 +241,8 @@ class SolverExplicit:
             cmd.launch()
         if self.contact is not None:
             self.contact.add_forces(state_in)
+        if self.substrate is not None:
+            self.substrate.add_forces(state_in)
         integrate.set_param_by_name("damping", self.damping if damping is None else damping)
         integrate.set_param_by_name("dt", dt)
         integrate.launch()
@@ -243,6 +270,8 @@ class SolverExplicit:
                                   "step", step=0, time=0.0)
         if self.contact is not None:
             dt = self.contact.limit_dt(state, dt)
+        if self.substrate is not None:
+            dt = self.substrate.limit_dt(state, dt)
         return self.cfl_safety * dt
 
     def check(self, state: State, step: int, time: float) -> None:
