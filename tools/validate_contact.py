@@ -225,7 +225,7 @@ def tag(sweep: dict) -> str:
     return f"h {sweep['h_mm']:g} mm / {sweep['layers']} layers"
 
 
-def report(args, sweeps, costs, case, command, machine) -> str:
+def report(args, sweeps, costs, case, command, machine, cost_mesh=None) -> str:
     base = sweeps[0]
     lines = [f"Command: `{command}` ({machine}). Default finger with the scene's `[contact]` "
              f"(thickness {base['thickness_mm']:g} mm, kappa = {base['area_stiffness']:.3g} "
@@ -295,7 +295,8 @@ def report(args, sweeps, costs, case, command, machine) -> str:
                              f"{rb['tip_mm']:.2f} mm): within 3 %: "
                              f"{'yes' if change <= 0.03 else 'no'}.")
     if costs:
-        lines += ["", f"### Cost per step, h = {base['h_mm']:g} mm", "",
+        h_cost, layers_cost = cost_mesh or (base["h_mm"], base["layers"])
+        lines += ["", f"### Cost per step, h = {h_cost:g} mm, {layers_cost} layers", "",
                   "| state | step, contact on [ms] | step, contact off [ms] | contact pass [ms] "
                   "| share of the step | vertices in contact | list build [ms] | "
                   "stable_dt [ms] |", "|---|---|---|---|---|---|---|---|"]
@@ -346,6 +347,13 @@ def main(argv=None) -> int:
                     help="run only the 19 kPa case (with --case-cache, to reuse it later)")
     ap.add_argument("--case-dir", type=Path, default=None,
                     help="also write the 19 kPa case file (p19kPa.npz) into this directory")
+    ap.add_argument("--cost-from", type=Path, default=None, metavar="CASE.npz",
+                    help="time the step at this case file's settled and peak-pressure frames "
+                         "(its mesh: --cost-mm, --cost-layers) instead of the 19 kPa case's")
+    ap.add_argument("--cost-mm", type=float, default=None, help="mesh of --cost-from")
+    ap.add_argument("--cost-layers", type=int, default=None, help="layers of --cost-from")
+    ap.add_argument("--note", action="append", default=[],
+                    help="a line to add at the end of the section (repeatable)")
     ap.add_argument("--section", default="Contact: the finger from 0 to 30 kPa")
     ap.add_argument("--no-md", action="store_true",
                     help="do not write VALIDATION.md (a partial run to --load later)")
@@ -387,8 +395,19 @@ def main(argv=None) -> int:
     if not states and "states" in sweeps[0]:
         states = [(f"{p:g} kPa equilibrium", p, x) for p, x in sorted(sweeps[0]["states"].items())
                   if p in (0.0, 19.0, 30.0)]
-    costs = [] if args.no_cost else cost(args.finger_mm[0], args.layers, states)
-    body = report(args, sweeps, costs, case, command, machine)
+    cost_mesh = (args.finger_mm[0], args.layers)
+    if args.cost_from is not None:
+        with np.load(args.cost_from) as f:
+            x, p_pa = f["node_points_m"].astype(np.float64), f["pressure_pa"]
+        peak = int(np.argmax(p_pa.max(axis=1)))
+        states = [("settled", 0.0, x[0]),
+                  (f"quasi-static {p_pa[peak].max() / 1e3:g} kPa", p_pa[peak].max() / 1e3,
+                   x[peak])]
+        cost_mesh = (args.cost_mm or cost_mesh[0], args.cost_layers or cost_mesh[1])
+    costs = [] if args.no_cost else cost(*cost_mesh, states)
+    body = report(args, sweeps, costs, case, command, machine, cost_mesh)
+    if args.note:
+        body += "\n" + "\n".join(args.note) + "\n"
     if not args.no_md:
         write_section(args.section, body)
     if args.json:

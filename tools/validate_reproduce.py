@@ -39,6 +39,13 @@ def run(out: Path, extra, jobs: int) -> tuple[dict, float]:
     return json.loads((out / "study.json").read_text()), time.perf_counter() - start
 
 
+def sim_seconds(out: Path) -> float:
+    """Summed wall time of the cases in ``out/run/summary.json`` [s]."""
+    from warpfinger.runs import load_summary
+
+    return sum(c.get("wall_s") or 0.0 for c in load_summary(out / "run").get("cases", {}).values())
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick-dir", type=Path, default=Path("runs/quick"))
@@ -72,10 +79,10 @@ def main(argv=None) -> int:
         f"contact on). Quick: level cases {sq['ramp_s']:g} / {sq['hold_s']:g} / "
         f"{sq['release_s']:g} s, random {sq['random_duration_s']:g} s; medium: "
         f"{sm['ramp_s']:g} / {sm['hold_s']:g} / {sm['release_s']:g} s, random "
-        f"{sm['random_duration_s']:g} s (`--set {' --set '.join(MEDIUM)}`). Wall time of "
-        f"this call: quick {t_quick:.0f} s, medium {t_medium:.0f} s (cases already in the "
-        f"folders are reused; first simulation: quick {quick['seconds']:.0f} s, medium "
-        f"{medium['seconds']:.0f} s as recorded in study.json of the last call).",
+        f"{sm['random_duration_s']:g} s (`--set {' --set '.join(MEDIUM)}`). Simulation wall "
+        f"time (the cases' wall_s in run/summary.json, summed; the machine was loaded): "
+        f"quick {sim_seconds(args.quick_dir):.0f} s, medium {sim_seconds(args.medium_dir):.0f} "
+        f"s; this call, reusing those cases: quick {t_quick:.0f} s, medium {t_medium:.0f} s.",
         "",
         f"Tolerance: {TOLERANCE} in R^2, the resolution of the paper's claim (R^2 > 0.99). "
         f"Paper protocol (fit and score on the same case), the four paper points 2-5. "

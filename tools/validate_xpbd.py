@@ -139,7 +139,7 @@ def main(argv=None) -> int:
                  "explicit - 1 | wall [s] |", "|---|---|---|---|---|"]
         for cfl, n, dz, d, wall in rows:
             lines.append(f"| {cfl:g} | {n} | {dz * 1e3:+.5f} | {d * 100:+.2f} % | {wall:.0f} |")
-        lines += ["", "The difference shrinks with the substep (about h^2 from 0.25 down) "
+        lines += ["", "The difference shrinks with the substep (by 8, then 3, per halving) "
                   "and not with the iterations: at a fixed substep more iterations only "
                   "converge each step to XPBD's own fixed point, O(h^2) off the equilibrium."]
         body = "\n".join(lines) + "\n"

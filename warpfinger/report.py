@@ -269,6 +269,10 @@ def _sweep_table(sweep: dict) -> list[str]:
     return out
 
 
+def _max_k(sweep: dict) -> int:
+    return max(int(k) for entry in sweep["methods"].values() for k in entry["k"])
+
+
 def _sweep_section(summary: dict) -> list[str]:
     out = []
     for kind, sweep in summary["sweeps"].items():
@@ -277,7 +281,8 @@ def _sweep_section(summary: dict) -> list[str]:
         out += [f"### {kind} sensors", "",
                 f"Selected by the worst target's pooled R^2 under `{sweep['select_by']}`; "
                 f"minimal k reaching {sweep['target_r2']} (both targets), exhaustive: "
-                + ", ".join(f"{p} {exh['minimal_k'][p]}" for p in sweep["protocols"])
+                + ", ".join(f"{p} {exh['minimal_k'][p] or f'none up to {_max_k(sweep)}'}"
+                            for p in sweep["protocols"])
                 + f". Best set: {best['method']} k = {best['k']} ({', '.join(best['sites'])}, "
                 f"x = {', '.join(_f(x, 1) for x in best['x_mm'])} mm). Files: "
                 f"`{sweep['folder']}/` (results.csv, best.json, sweep.rrd).", "",
