@@ -359,8 +359,12 @@ def main(argv=None) -> int:
                     help="do not write VALIDATION.md (a partial run to --load later)")
     args = ap.parse_args(argv)
     machine = f"{platform.processor() or platform.machine()}, {platform.system()}, one core"
-    command = "python tools/validate_contact.py " + " ".join(sys.argv[1:] if argv is None
-                                                           else argv)
+    shown, skip = [], False
+    for a in (sys.argv[1:] if argv is None else argv):
+        if not skip and a != "--note":
+            shown.append(a)
+        skip = a == "--note"  # the notes are printed below the section, not in the command
+    command = "python tools/validate_contact.py " + " ".join(shown)
     progress = [] if args.json else None
 
     def log(item):

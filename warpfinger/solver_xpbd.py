@@ -165,7 +165,9 @@ class SolverXPBD:
     relax_cfl: float = 0.25
     """Fraction of the shear-wave limit used by :meth:`relax`. XPBD's fixed point is off the
     equilibrium by O(h^2) (measured order 2.0 on a stretched cube, tests/test_solver_xpbd.py);
-    on the cantilever at 2 iterations the tip is 2.0 % soft at 0.5 and 0.25 % at 0.25."""
+    on the cantilever at 2 iterations the tip is 2.0 % soft at 0.5 and 0.25 % at 0.25, but on
+    the coarse finger at 4 kPa (thin walls, high stress) 15 % short at 0.25 (VALIDATION.md):
+    lower it for finger quasi-static work."""
 
     def __init__(self, model: Model, config=None, *, max_speed: float | None = None,
                  contact=None):
