@@ -204,8 +204,8 @@ def main(argv=None) -> int:
                      f"{motion:.3g} of its displacement (tol {RELAX_TOL:g}).")
     lines += ["", "XPBD's fixed point differs from the equilibrium of the same energy by "
               "O(h^2) in the substep h (order 2.0 measured on a stretched cube, "
-              "tests/test_solver_xpbd.py); iterations beyond the first few do not remove "
-              "it. The difference shrinks with the substep, not with the iterations."]
+              "tests/test_solver_xpbd.py); a difference that does not shrink with the "
+              "substep is not that offset (see the notes under this table)."]
     body = "\n".join(lines) + "\n"
     print(body)
     if not args.no_md:

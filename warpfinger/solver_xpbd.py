@@ -165,9 +165,10 @@ class SolverXPBD:
     relax_cfl: float = 0.25
     """Fraction of the shear-wave limit used by :meth:`relax`. XPBD's fixed point is off the
     equilibrium by O(h^2) (measured order 2.0 on a stretched cube, tests/test_solver_xpbd.py);
-    on the cantilever at 2 iterations the tip is 2.0 % soft at 0.5 and 0.25 % at 0.25, but on
-    the coarse finger at 4 kPa (thin walls, high stress) 15 % short at 0.25 (VALIDATION.md):
-    lower it for finger quasi-static work."""
+    on the cantilever at 2 iterations the tip is 2.0 % soft at 0.5 and 0.25 % at 0.25. On
+    the coarse finger at 4 kPa the relaxed tip is 10-16 % short of the explicit one and
+    more so at smaller substeps (VALIDATION.md): the stopping test is met before the
+    bending has settled there, so finger quasi-static results need the explicit solver."""
 
     def __init__(self, model: Model, config=None, *, max_speed: float | None = None,
                  contact=None):
@@ -401,9 +402,9 @@ class SolverXPBD:
         Rayleigh quotients of the displacement since the start and over the last window
         (forces from the same energy), and converged when the window-mean displacement
         moved less than ``tol`` of this solve's displacement over a window of 1 / omega,
-        from the second window on. What it converges to is the XPBD fixed point, which
-        approaches the equilibrium of the energy as the iterations converge (validated in
-        tools/validate_xpbd.py against the explicit solver).
+        from the second window on. What it converges to is the XPBD fixed point, O(h^2)
+        off the equilibrium of the energy (see ``relax_cfl`` for where the stopping test
+        falls short; tools/validate_xpbd.py compares it with the explicit solver).
 
         Returns:
             A :class:`RelaxResult`.
