@@ -21,6 +21,8 @@ import time
 import numpy as np
 import warp as wp
 
+import validation_md
+
 ROOT = Path(__file__).resolve().parents[1]
 SECTION = "Solver throughput (tools/bench.py)"
 PRESSURE = 2.0e3   # Pa, held on every cavity in the throughput runs
@@ -407,16 +409,7 @@ def markdown(info, rows, batch, studies, args) -> str:
 
 def write_section(name: str, body: str) -> None:
     """Replace (or append) the section ``## name`` of BENCHMARKS.md."""
-    path = ROOT / "BENCHMARKS.md"
-    text = path.read_text() if path.exists() else "# Benchmarks\n"
-    head = f"## {name}\n"
-    if head in text:
-        before, rest = text.split(head, 1)
-        after = rest[rest.find("\n## "):] if "\n## " in rest else ""
-        text = before + head + "\n" + body + after
-    else:
-        text = text.rstrip() + "\n\n" + head + "\n" + body
-    path.write_text(text.rstrip() + "\n")
+    validation_md.write_section(name, "\n" + body, file="BENCHMARKS.md")
 
 
 def main() -> None:

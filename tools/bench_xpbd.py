@@ -21,6 +21,8 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+import validation_md
+
 from warpfinger.cases import plan_cases
 from warpfinger.contact import ContactPenalty
 from warpfinger.mesher import build_mesh
@@ -36,16 +38,7 @@ SECTION = "XPBD solver against the explicit solver (tools/bench_xpbd.py)"
 
 def write_section(name: str, body: str) -> None:
     """Replace (or append) the section ``## name`` of BENCHMARKS.md."""
-    path = ROOT / "BENCHMARKS.md"
-    text = path.read_text()
-    head = f"## {name}\n"
-    if head in text:
-        before, rest = text.split(head, 1)
-        after = rest[rest.find("\n## "):] if "\n## " in rest else ""
-        text = before + head + body + after
-    else:
-        text = text.rstrip() + "\n\n" + head + body
-    path.write_text(text.rstrip() + "\n")
+    validation_md.write_section(name, body, file="BENCHMARKS.md")
 
 
 class _Config:

@@ -1,15 +1,19 @@
-"""Writing sections of VALIDATION.md, shared by the tools/validate_*.py scripts."""
+"""Writing sections of VALIDATION.md and BENCHMARKS.md, shared by the tools/ scripts."""
 
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
+_HEADERS = {
+    "VALIDATION.md": "# Validation\n\nNumbers written by tools/validate_*.py.\n",
+    "BENCHMARKS.md": "# Benchmarks\n\nNumbers written by tools/bench*.py.\n",
+}
 
-def write_section(name: str, body: str) -> None:
-    """Replace (or append) the section ``## name`` of VALIDATION.md."""
-    path = ROOT / "VALIDATION.md"
-    text = (path.read_text() if path.exists()
-            else "# Validation\n\nNumbers written by tools/validate_*.py.\n")
+
+def write_section(name: str, body: str, file: str = "VALIDATION.md") -> None:
+    """Replace (or append) the section ``## name`` of ``file`` (at the project root)."""
+    path = ROOT / file
+    text = path.read_text() if path.exists() else _HEADERS.get(file, f"# {path.stem}\n")
     head = f"## {name}\n"
     if head in text:
         before, rest = text.split(head, 1)

@@ -170,6 +170,9 @@ class SolverXPBD:
     more so at smaller substeps (VALIDATION.md): the stopping test is met before the
     bending has settled there, so finger quasi-static results need the explicit solver."""
 
+    relax_secants: int = 3
+    """:meth:`relax` damps with the smallest of this many last window secants (see there)."""
+
     def __init__(self, model: Model, config=None, *, max_speed: float | None = None,
                  contact=None):
         self.model = model
@@ -391,6 +394,31 @@ class SolverXPBD:
         self.check(state, step, time)
         return state, other, time, step
 
+    def _relax_probes(self) -> tuple[State, State]:
+        """Two scratch states for :meth:`_map_force`, made once."""
+        if getattr(self, "_probes", None) is None:
+            self._probes = (self.scratch_state(), self.scratch_state())
+        return self._probes
+
+    def _map_force(self, state: State, probe_in: State, probe_out: State, control: Control,
+                   dt: float, free: np.ndarray, mass: np.ndarray) -> np.ndarray:
+        """Out-of-balance force of the XPBD map at ``state`` [N], shape (node_count, 3).
+
+        r = M (Phi(x) - x) / h^2 over free components, Phi(x) one undamped substep of h from
+        x at rest: zero exactly at XPBD's fixed point (where the relaxation ends), and for
+        converged iterations r = M / h^2 (M / h^2 + K)^-1 f(x) (implicit Euler, linearised),
+        which is the true force f for modes with omega h << 1 and filters the stiff volume
+        modes, whose true force at the fixed point is the O(h^2) offset times the bulk
+        stiffness (measured: max |f| stays at 0.95 of the load on the coarse finger while
+        the bending settles). With velocity, a substep is v' = v + h r / m, so the
+        explicit relaxation's Rayleigh quotients and critical damping apply to r.
+        """
+        probe_in.assign(state)
+        probe_in.particle_qd.zero_()
+        self.step(probe_in, probe_out, control, dt, damping=0.0)
+        moved = probe_out.positions() - state.positions()
+        return np.where(free, mass * moved / (dt * dt), 0.0)
+
     def relax(self, state: State, control: Control, tol: float = 1e-3,
               max_steps: int = 200_000, *, monitor_steps: int = 10,
               check_steps: int = 1000, on_window=None) -> RelaxResult:
@@ -417,9 +445,11 @@ class SolverXPBD:
         mass = m.node_mass_np[:, None]
         g = np.asarray(m.gravity, dtype=np.float64)
 
+        dt = self.relax_cfl / self.cfl_safety * self.stable_dt(state)
+        probe_in, probe_out = self._relax_probes()
+
         def residual(s):
-            f = ex.compute_forces(s, control).numpy().astype(np.float64)
-            return np.where(free, f + mass * g, 0.0)
+            return self._map_force(s, probe_in, probe_out, control, dt, free, mass)
 
         r_ext = np.where(free, ex.compute_forces(state, control, elastic=False).numpy()
                          + mass * g, 0.0)
@@ -431,10 +461,11 @@ class SolverXPBD:
         x_start = state.positions()
         size = float(np.ptp(m.rest_positions_np, axis=0).max())
         m_floor = float(m.node_mass_np.sum()) * (1e-7 * size) ** 2
-        x_snap, r_snap = x_start.copy(), r0.copy()
         u_sum, u_mean, samples = np.zeros_like(x_start), np.zeros_like(x_start), 0
+        r_sum, r_mean = np.zeros_like(x_start), r0.copy()
+        secants: list[float] = []
+        motion_prev = math.inf
         cur, nxt = state, self.scratch_state()
-        dt = self.relax_cfl / self.cfl_safety * self.stable_dt(cur)
         alpha, omega, omega_u, omega_sec, time = 0.0, 0.0, 0.0, math.inf, 0.0
         window_start, window_length, worst = 0.0, 0.0, 0.0
         residual_now, motion, converged, steps, judged, m_u = 1.0, math.inf, False, 0, 0, 0.0
@@ -446,8 +477,8 @@ class SolverXPBD:
                 x = cur.positions()
                 r = residual(cur)
                 u = np.where(free, x - x_start, 0.0)
-                d = np.where(free, x - x_snap, 0.0)
                 u_sum += u
+                r_sum += r
                 samples += 1
                 k_u, m_u = float(np.sum(u * (r0 - r))), float(np.sum(mass * u * u))
                 residual_now = float(np.max(np.linalg.norm(r, axis=1))) / f_ref
@@ -457,9 +488,11 @@ class SolverXPBD:
                     omega = min(omega_u, omega_sec)
                     alpha = min(2.0 * omega, 2.0 / dt)
                 if omega > 0.0 and time - window_start >= window_length:
-                    mean = u_sum / samples
-                    moved = float(np.sum(mass * (mean - u_mean) ** 2))
-                    u_mean, u_sum, samples = mean, np.zeros_like(u_sum), 0
+                    mean, mean_r = u_sum / samples, r_sum / samples
+                    d, d_r = mean - u_mean, r_mean - mean_r
+                    moved = float(np.sum(mass * d * d))
+                    u_mean, r_mean, samples = mean, mean_r, 0
+                    u_sum, r_sum = np.zeros_like(u_sum), np.zeros_like(r_sum)
                     if window_length > 0.0:
                         motion = math.sqrt(moved / max(m_u, m_floor))
                         judged += 1
@@ -467,14 +500,17 @@ class SolverXPBD:
                             on_window({"steps": steps, "time": time, "omega_u": omega_u,
                                        "omega_secant": omega_sec, "residual": worst,
                                        "motion": motion})
-                        if motion < tol and judged >= 2:
+                        ratio = motion / motion_prev
+                        left = motion * max(1.0, ratio / (1.0 - ratio)) if ratio < 1.0 else math.inf
+                        if left < tol and judged >= 2:
                             converged, residual_now = True, worst
                             break
-                        k_d, m_d = float(np.sum(d * (r_snap - r))), float(np.sum(mass * d * d))
-                        if k_d > 0.0 and m_d > 0.0:
-                            omega_sec = math.sqrt(k_d / m_d)
+                        motion_prev = motion
+                        k_d = float(np.sum(d * d_r))
+                        if k_d > 0.0 and moved > 0.0:
+                            secants = (secants + [math.sqrt(k_d / moved)])[-self.relax_secants:]
+                            omega_sec = min(secants)
                     window_start, window_length, worst = time, 1.0 / omega, 0.0
-                    x_snap, r_snap = x, r
             if steps % check_steps == 0:
                 self.check(cur, steps, time)
         if cur is not state:
