@@ -61,6 +61,19 @@ DOF_Z = wp.constant(4)
 """Bits of the per-node constraint mask (``fixed_mask``): 7 = clamped in x, y and z."""
 
 
+@wp.func
+def free_part(v: wp.vec3, mask: int):
+    """v with the components constrained by ``mask`` (DOF_X | DOF_Y | DOF_Z bits) zeroed."""
+    out = wp.vec3(v[0], v[1], v[2])
+    if mask & DOF_X:
+        out[0] = 0.0
+    if mask & DOF_Y:
+        out[1] = 0.0
+    if mask & DOF_Z:
+        out[2] = 0.0
+    return out
+
+
 # --- Element geometry ------------------------------------------------------------------
 
 
@@ -433,21 +446,10 @@ def relax_monitor_kernel(
     w = (x[a] - x_rest[a]) + x_lo[a]
     r = f[a] + m * gravity
     mask = fixed_mask[a]
-    if mask & DOF_X:
-        u[0] = 0.0
-        d[0] = 0.0
-        w[0] = 0.0
-        r[0] = 0.0
-    if mask & DOF_Y:
-        u[1] = 0.0
-        d[1] = 0.0
-        w[1] = 0.0
-        r[1] = 0.0
-    if mask & DOF_Z:
-        u[2] = 0.0
-        d[2] = 0.0
-        w[2] = 0.0
-        r[2] = 0.0
+    u = free_part(u, mask)
+    d = free_part(d, mask)
+    w = free_part(w, mask)
+    r = free_part(r, mask)
     wp.atomic_add(out, 0, wp.dot(u, r_start[a] - r))
     wp.atomic_add(out, 1, m * wp.dot(u, u))
     wp.atomic_max(out, 2, wp.length(r))
@@ -489,15 +491,7 @@ def residual_kernel(
 ):
     """r = f + m g [N] with constrained components zeroed (the free out-of-balance force)."""
     a = wp.tid()
-    ra = f[a] + mass[a] * gravity
-    mask = fixed_mask[a]
-    if mask & DOF_X:
-        ra[0] = 0.0
-    if mask & DOF_Y:
-        ra[1] = 0.0
-    if mask & DOF_Z:
-        ra[2] = 0.0
-    r[a] = ra
+    r[a] = free_part(f[a] + mass[a] * gravity, fixed_mask[a])
 
 
 # --- Stability and checks --------------------------------------------------------------
