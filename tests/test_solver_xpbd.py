@@ -1,5 +1,5 @@
 """SolverXPBD: the constraint derivatives, a homogeneous stretch against the closed form and
-the explicit solver, the coarse cantilever against the explicit solver, the clamp,
+the explicit solver, the coarse cantilever and finger against the explicit solver, the clamp,
 reproducibility, blow-up reports and the scene keys."""
 
 import math
@@ -237,6 +237,41 @@ def test_cantilever_tip_matches_explicit(cantilever):
     # (test_uniaxial_stretch...), 0.3 % at the relaxation's substep on a finer beam
     # (tools/validate_xpbd.py); 3 % is the brief's bound.
     assert ref < 0.0 and abs(tip / ref - 1.0) <= 0.03
+
+
+@pytest.mark.slow
+def test_finger_quasi_static_tip_matches_explicit_by_continuation():
+    """Coarse finger (8 mm, one layer, no contact: 4 kPa is below wall touch), settled by
+    the explicit solver, then 4 kPa by each solver from that state: the continuation in
+    which the old XPBD stopping test (true-force Rayleigh quotients, omega 100-270 rad/s
+    against the bending's 13-16) stopped with the tip 10-16 % short."""
+    scene = load_scene("pneunet", ["mesh.max_size_mm=8", "mesh.min_layers=1",
+                                   "contact.enabled=false"])
+    mesh = build_mesh(scene)
+    model = build_model(scene, mesh)
+    probes = make_probes(scene, mesh)
+    tol = 1e-3
+    state, control = model.state(), model.control()
+    explicit = SolverExplicit(model, scene.solver)
+    assert explicit.relax(state, control, tol=tol).converged
+    settled = state.positions()
+    tip0 = probes.read(settled)[0]
+    control.set_pressure(4.0e3)
+    assert explicit.relax(state, control, tol=tol).converged
+    ref = probes.read(state.positions())[0] - tip0
+    solver = SolverXPBD(model, Config(iterations=2))
+    state.set_positions(settled)
+    state.particle_qd.zero_()
+    result = solver.relax(state, control, tol=tol)
+    assert result.converged
+    tip = probes.read(state.positions())[0] - tip0
+    # Same energy: |tip - ref| <= XPBD's O(h^2) offset at relax_cfl = 0.25 (1.1 % here,
+    # 1.75 % on the 6 mm finger, where it falls 10.3 -> 1.75 -> 0.29 % over substeps 0.5,
+    # 0.25, 0.125: VALIDATION.md) + both solves' remaining motion (tol each, 0.2 %); 3 % is
+    # the project's XPBD-to-explicit bound (cantilever above), a quarter of the 12.0 % the
+    # premature stop left on this mesh.
+    assert np.linalg.norm(ref) > 5e-3  # a real bend [m]: the tip moves about 11 mm
+    assert np.linalg.norm(tip - ref) <= 0.03 * np.linalg.norm(ref)
 
 
 def transient(model, solver, steps, dt):

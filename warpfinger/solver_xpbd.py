@@ -165,11 +165,9 @@ class SolverXPBD:
     relax_cfl: float = 0.25
     """Fraction of the shear-wave limit used by :meth:`relax`. XPBD's fixed point is off the
     equilibrium by O(h^2) (measured order 2.0 on a stretched cube, tests/test_solver_xpbd.py);
-    on the cantilever at 2 iterations the tip is 2.0 % soft at 0.5 and 0.25 % at 0.25. On
-    the coarse finger at 4 kPa the relaxed tip is 10-16 % short of the explicit one and
-    more so at smaller substeps (VALIDATION.md): the stopping test is met before the
-    bending has settled there, so finger quasi-static results need the explicit solver."""
-
+    on the cantilever at 2 iterations the tip is 2.0 % soft at 0.5 and 0.25 % at 0.25, on
+    the coarse finger at 4 kPa 10.3 % at 0.5, 1.75 % at 0.25 and 0.29 % at 0.125
+    (VALIDATION.md)."""
     relax_secants: int = 3
     """:meth:`relax` damps with the smallest of this many last window secants (see there)."""
 
@@ -201,6 +199,7 @@ class SolverXPBD:
         self._lam_node = wp.zeros(model.node_count, dtype=float, device=d)
         self._dt_buf = wp.zeros(1, dtype=float, device=d)
         self._launch_cache: dict = {}
+        self._probes: tuple[State, State] | None = None  # relax's map-force states
         if contact is not None:
             self._lam_contact = wp.zeros(contact.vertex_count, dtype=float, device=d)
             self._split = wp.zeros(model.node_count, dtype=float, device=d)
@@ -396,7 +395,7 @@ class SolverXPBD:
 
     def _relax_probes(self) -> tuple[State, State]:
         """Two scratch states for :meth:`_map_force`, made once."""
-        if getattr(self, "_probes", None) is None:
+        if self._probes is None:
             self._probes = (self.scratch_state(), self.scratch_state())
         return self._probes
 
@@ -424,18 +423,35 @@ class SolverXPBD:
               check_steps: int = 1000, on_window=None) -> RelaxResult:
         """Quasi-static solve: damped XPBD substeps until the motion stops, in place.
 
-        The explicit solver's dynamic relaxation (:meth:`SolverExplicit.relax`), with XPBD
-        substeps of ``relax_cfl`` times the shear-wave limit as the integrator (a quarter:
-        the fixed point's O(h^2) offset, not stability, sets it): damping alpha = 2 omega from
-        Rayleigh quotients of the displacement since the start and over the last window
-        (forces from the same energy), and converged when the window-mean displacement
-        moved less than ``tol`` of this solve's displacement over a window of 1 / omega,
-        from the second window on. What it converges to is the XPBD fixed point, O(h^2)
-        off the equilibrium of the energy (see ``relax_cfl`` for where the stopping test
-        falls short; tools/validate_xpbd.py compares it with the explicit solver).
+        The explicit solver's dynamic relaxation (:meth:`SolverExplicit.relax`) with XPBD
+        substeps of ``relax_cfl`` times the shear-wave limit as the integrator (the fixed
+        point's O(h^2) offset, not stability, sets it), and three changes that its
+        stopping test needs with this integrator:
+
+        - The force is the XPBD map's, r = M (Phi(x) - x) / h^2 (:meth:`_map_force`, one
+          extra substep per monitor), not the energy's: at XPBD's fixed point the true
+          force of the stiff volume terms stays at about the load (the O(h^2) offset
+          times the bulk stiffness), and Rayleigh quotients of it measured omega = 100-270
+          rad/s on the coarse finger whose bending mode is at 13-16 rad/s. Damping at
+          2 omega then overdamped the bending (it crept at omega_1^2 / alpha) and the
+          windows of 1 / omega were too short to see it: the test passed with the tip
+          10-16 % short (VALIDATION.md).
+        - The secant is taken between window means of u and r (the window's samples
+          average out the ringing of the partly converged sweeps, a few per cent of the
+          load in r), and omega is the smallest of the last ``relax_secants`` of them
+          (at 0.5 of the shear limit single secants alternated between 13 and 1,100 rad/s).
+        - Converged when the remaining motion, extrapolated from the ratio q of the last
+          two window motions, motion * max(1, q / (1 - q)) (a geometric series; at most the
+          last motion for a critically damped mode, q < 1/2), is below ``tol`` of this
+          solve's displacement, from the second window on; q >= 1 never converges. This
+          holds the test off while a mode creeps, whatever omega is.
+
+        What it converges to is the XPBD fixed point, O(h^2) off the equilibrium of the
+        energy (coarse finger at 4 kPa, tools/validate_xpbd.py).
 
         Returns:
-            A :class:`RelaxResult`.
+            A :class:`RelaxResult`; ``residual`` is max |r| of the XPBD map over the last
+            window, relative to ``reference_force``.
         """
         m = self.model
         ex = self.forces
