@@ -49,7 +49,7 @@ def test_results_csv_has_one_row_per_method_k_protocol_target(swept):
         assert float(r["r2_worst_case"]) == min(float(r[f"r2:{c}"]) for c in scored)
 
 
-def test_best_json_agrees_with_results_csv(swept):
+def test_best_json_agrees_with_results_csv(run_dir, swept):
     best = json.loads((swept / "best.json").read_text())
     rows = read_csv(swept / "results.csv")
     b = best["best"]
@@ -60,6 +60,8 @@ def test_best_json_agrees_with_results_csv(swept):
             assert row["sites"] == " ".join(b["sites"])
             assert float(row["r2"]) == pytest.approx(r2, rel=1e-9)
     assert best["select_by"] == "lopo" and best["target_r2"] == 0.99
+    # The record names the command as it was given (here through main(argv), not sys.argv).
+    assert best["command"] == f"warpfinger sweep {run_dir} --out {swept} --quiet"
     assert set(best["methods"]) == {"exhaustive", "greedy", "qr"}
     assert best["paper_points"]["sites"] == ["site05", "site10", "site15", "site20"]
     # The readout is usable: intercept plus one weight per sensor and target, in mm.

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import shlex
 import sys
 
 from warpfinger import __version__
@@ -123,6 +124,8 @@ def main(argv=None) -> int:
     """Run the command line; return the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
+    # The command line as given, for the records that name it (summary.json, report.md).
+    args.command_line = shlex.join(["warpfinger", *(sys.argv[1:] if argv is None else argv)])
     try:
         return args.run(args)
     except WarpfingerError as exc:

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import shlex
-import sys
-
 
 def register(sub) -> None:
     from warpfinger.cli import HelpFormatter
@@ -48,7 +45,7 @@ def cmd_reproduce(args) -> int:
     options = StudyOptions(out=Path(args.out), quick=args.quick, substrate=args.substrate,
                            device=args.device, overrides=tuple(args.overrides),
                            jobs=args.jobs, exports=not args.no_export,
-                           command=shlex.join(["warpfinger", *sys.argv[1:]]))
+                           command=args.command_line)
     summary = run_study(options)
     for claim in summary["claims"]:
         print(f"{claim['status']:4s}  {claim['id']}: {claim['measured']}")

@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import shlex
-import sys
-
 
 def register(sub) -> None:
     from warpfinger.cli import HelpFormatter
@@ -92,7 +89,7 @@ def cmd_simulate(args) -> int:
         summary = simulate(scene, cases, out, device=device,
                            quasi_static=True if args.quasi_static else None,
                            duration=args.duration_s, exporters=exporters, jobs=args.jobs,
-                           command=shlex.join(["warpfinger", *sys.argv[1:]]))
+                           command=args.command_line)
         written = exporters.close()
     for name, case in summary["cases"].items():
         final = case["final_tip_displacement_mm"]

@@ -202,7 +202,7 @@ def cmd_sweep(args) -> int:
         targets=tuple(t.strip() for t in args.targets.split(",") if t.strip()),
         noise_std=args.noise_std * factor, quantum=args.quantum * factor, seed=args.seed)
     out = Path(args.out) if args.out else Path(args.run_dir) / "sweep"
-    extra = {"run_dir": str(args.run_dir), "command": " ".join(["warpfinger"] + sys.argv[1:])}
+    extra = {"run_dir": str(args.run_dir), "command": args.command_line}
     return _finish(args, data, out, extra, None if rrd is None else (rrd, cases[0]))
 
 
@@ -213,5 +213,5 @@ def cmd_sweep_measured(args) -> int:
     data = sweep_data(recordings, sensor_x_mm=x_mm, sensor_unit=unit)
     manifest = Path(args.manifest)
     out = Path(args.out) if args.out else manifest.with_name(f"{manifest.stem}_sweep")
-    extra = {"manifest": str(manifest), "command": " ".join(["warpfinger"] + sys.argv[1:])}
+    extra = {"manifest": str(manifest), "command": args.command_line}
     return _finish(args, data, out, extra)
