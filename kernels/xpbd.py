@@ -73,7 +73,7 @@ import warp as wp
 
 from warpfinger.kernels.contact import (NO_FACE, contact_normal, triangle_closest_weights,
                                        weighted_point)
-from warpfinger.kernels.fem import DOF_X, DOF_Y, DOF_Z, edge, two_sum_lo
+from warpfinger.kernels.fem import DOF_X, DOF_Y, DOF_Z, edge, free_part, two_sum_lo
 from warpfinger.kernels.material import yeoh_dev_energy, yeoh_dev_pk1
 
 
@@ -82,15 +82,7 @@ def axis_weights(inv_mass: wp.array(dtype=float), fixed_mask: wp.array(dtype=wp.
                  a: int) -> wp.vec3:
     """Inverse mass per axis of node a [1/kg]: zero on the clamped axes."""
     w = inv_mass[a]
-    m = fixed_mask[a]
-    out = wp.vec3(w, w, w)
-    if m & DOF_X:
-        out[0] = 0.0
-    if m & DOF_Y:
-        out[1] = 0.0
-    if m & DOF_Z:
-        out[2] = 0.0
-    return out
+    return free_part(wp.vec3(w, w, w), fixed_mask[a])
 
 
 @wp.func
@@ -183,15 +175,7 @@ def velocity_kernel(
 ):
     """v = (x - x0) / h [m/s] after the constraint iterations; zero on clamped axes."""
     a = wp.tid()
-    vn = ((x[a] - x0[a]) + (x_lo[a] - x0_lo[a])) * (1.0 / params[0])
-    mask = fixed_mask[a]
-    if mask & DOF_X:
-        vn[0] = 0.0
-    if mask & DOF_Y:
-        vn[1] = 0.0
-    if mask & DOF_Z:
-        vn[2] = 0.0
-    v[a] = vn
+    v[a] = free_part(((x[a] - x0[a]) + (x_lo[a] - x0_lo[a])) * (1.0 / params[0]), fixed_mask[a])
 
 
 # --- Constraint projections ------------------------------------------------------------
