@@ -291,6 +291,26 @@ def contact_force_kernel(
 
 
 @wp.kernel
+def contact_pair_kernel(
+    points: wp.array(dtype=wp.vec3),
+    tris: wp.array2d(dtype=wp.int32),
+    candidates: wp.array2d(dtype=wp.int32),
+    count: wp.array(dtype=wp.int32),
+    thickness: float,
+    face: wp.array(dtype=wp.int32),
+    weights: wp.array(dtype=wp.vec3),
+):
+    """face[s], weights[s]: the pair ``contact_force_kernel`` acts on (face -1 if none)."""
+    s = wp.tid()
+    face[s] = NO_FACE
+    if count[s] == 0:
+        return
+    t, w, d = nearest_candidate(s, thickness, points, tris, candidates, count)
+    face[s] = t
+    weights[s] = w
+
+
+@wp.kernel
 def contact_energy_kernel(
     mesh: wp.uint64,
     points: wp.array(dtype=wp.vec3),

@@ -157,6 +157,29 @@ class ContactPenalty:
                           self._k, self.thickness],
                   outputs=[state.particle_f if f is None else f], device=self.model.device)
 
+    def pairs(self, state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The vertex-triangle pairs closer than the thickness at ``state``.
+
+        Returns:
+            (vertex_node (P,), triangle_nodes (P, 3), weights (P, 3), stiffness (P,)):
+            model nodes of each pair's vertex and triangle, the barycentric weights of the
+            closest point (float32-accurate) and k_s [N/m], the pairs on which
+            :meth:`add_forces` acts.
+        """
+        self._gather(state)
+        if float(self._move.numpy()[0]) > 0.5 * self.skin:
+            self._build_lists()
+        face, weights = self._buffer("pair_face", wp.int32), self._buffer("pair_w", wp.vec3)
+        wp.launch(kc.contact_pair_kernel, dim=self.vertex_count,
+                  inputs=[self._points, self._tris, self._candidates, self._count,
+                          self.thickness], outputs=[face, weights], device=self.model.device)
+        face = face.numpy()
+        active = np.flatnonzero(face >= 0)
+        tri = self.surface_nodes[self.surface_tris[face[active]]]
+        k = self.vertex_stiffness[active].astype(np.float32).astype(np.float64)
+        return (self.surface_nodes[active].astype(np.int64), tri.astype(np.int64),
+                weights.numpy()[active].astype(np.float64), k)
+
     def _build_lists(self) -> None:
         """Rebuild the Verlet lists at the gathered points (growing them if they overflow)."""
         self.mesh.refit()

@@ -1,0 +1,230 @@
+"""The Newton static solver (warpfinger.solver_static) against derivatives and the relaxation.
+
+Its tangent is checked against central differences of its residual, its residual against
+central differences of its energy, its residual against the Warp force kernels, and its
+equilibria against ``SolverExplicit.relax`` on the cantilever, the coarse finger and two
+blocks in contact. Tolerances: a central difference of step eps has truncation error
+(eps |v| / h)^2 relative (h the element size) plus rounding u / eps relative (u = 2^-53
+times the sum's magnitude); the relaxation's tip error is bounded by its tolerance.
+"""
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warpfinger.contact import ContactPenalty
+from warpfinger.mesher import build_mesh
+from warpfinger.model import build_model
+from warpfinger.probes import make_probes
+from warpfinger.scene import load_scene
+from warpfinger.solver_explicit import SimulationError, SolverExplicit
+from warpfinger.solver_static import SolverStatic
+
+wp.init()
+
+
+def coarse_finger(volumetric="nodal", contact=False):
+    scene = load_scene("pneunet", ["mesh.max_size_mm=8", "mesh.min_layers=1",
+                                   f"contact.enabled={str(contact).lower()}",
+                                   f'solver.volumetric="{volumetric}"'])
+    mesh = build_mesh(scene)
+    return scene, mesh, build_model(scene, mesh)
+
+
+def perturbed(mesh, scale=1e-4, seed=0):
+    rng = np.random.default_rng(seed)
+    return mesh.points + scale * rng.standard_normal(mesh.points.shape)
+
+
+@pytest.mark.parametrize("volumetric", ["nodal", "element"])
+@pytest.mark.parametrize("pressure", [0.0, 3.0e3])
+def test_tangent_is_the_derivative_of_the_residual(volumetric, pressure):
+    scene, mesh, model = coarse_finger(volumetric)
+    solver = SolverStatic(model, scene.solver)
+    solver.ref.fixed[:] = False  # every component, the clamp's too
+    x = perturbed(mesh)
+    rng = np.random.default_rng(1)
+    v = rng.standard_normal(x.shape)
+    f0 = np.zeros_like(x)
+    eps = 1e-7  # [m]: eps |v|_node / h = 2e-7 / 8e-3, truncation about 1e-9
+    fd = -(solver.residual(x + eps * v, pressure, f0)
+           - solver.residual(x - eps * v, pressure, f0)) / (2 * eps)
+    kv = (solver.tangent(x, pressure) @ v.ravel()).reshape(x.shape)
+    # Reference: K v = -dr/dx v. Rounding: u |r| / eps with |r| / |K v| about h / |v|:
+    # 1e-16 * 8e-3 / 1e-7 ~ 1e-11; truncation 1e-9. Measured 4e-9 to 7e-9.
+    assert np.linalg.norm(kv - fd) <= 1e-7 * np.linalg.norm(fd)
+    assert np.abs(solver.tangent(x, pressure) - solver.tangent(x, pressure).T).max() \
+        <= 1e-12 * np.abs(kv).max() or pressure != 0.0  # symmetric without pressure
+
+
+@pytest.mark.parametrize("volumetric", ["nodal", "element"])
+def test_residual_is_minus_the_energy_gradient(volumetric):
+    scene, mesh, model = coarse_finger(volumetric)
+    solver = SolverStatic(model, scene.solver)
+    pressure, f_const = solver._loads(model.control())
+    x = perturbed(mesh)
+    rng = np.random.default_rng(2)
+    for p in (0.0, 3.0e3):
+        v = rng.standard_normal(x.shape)
+        v[solver.ref.fixed] = 0.0
+        exact = float(np.sum(solver.residual(x, p, f_const) * v))
+        errors = []
+        for eps in (1e-6, 1e-7):
+            fd = -(solver.energy(x + eps * v, p, f_const)
+                   - solver.energy(x - eps * v, p, f_const)) / (2 * eps)
+            errors.append(abs(fd - exact) / abs(exact))
+        # Reference: r = -dPi/dx, so the central difference converges to r . v as eps^2
+        # (measured 1.9e-5 -> 1.9e-7 over a decade): an inconsistent term would leave a
+        # floor. A hundred times smaller per decade, with 30 % slack, down to the floor the
+        # model itself has: the element volume term uses V_e and Dm^-1 rounded to float32
+        # separately, so d(V_e U(J))/dx and its force differ by a few u32 = 2^-24
+        # (measured 1e-7).
+        assert errors[1] <= 0.013 * errors[0] + 4 * 2.0**-24
+        assert errors[1] <= 1e-6
+
+
+def test_residual_matches_the_warp_forces():
+    scene, mesh, model = coarse_finger()
+    static = SolverStatic(model, scene.solver)
+    explicit = SolverExplicit(model, scene.solver)
+    state, control = model.state(), model.control()
+    x = perturbed(mesh)
+    state.set_positions(x)
+    control.set_pressure(5.0e3)
+    explicit.compute_forces(state, control)
+    pressure, f_const = static._loads(control)
+    r = static.residual(x, pressure, f_const)
+    f = state.particle_f.numpy().astype(np.float64) + f_const
+    f[static.ref.fixed] = 0.0
+    # Reference: the same formulas in float32: |f32 - f64| <= a few u32 times the sum of
+    # the magnitudes of the terms (bulk stress dominates: K |grad v| per node).
+    assert np.abs(f - r).max() <= 1e-4 * np.abs(r).max()
+
+
+def test_newton_equals_relax_on_the_cantilever():
+    scene = load_scene("cantilever", ["mesh.max_size_mm=5", "mesh.min_layers=1"])
+    mesh = build_mesh(scene)
+    model = build_model(scene, mesh)
+    a, b = model.state(), model.state()
+    control = model.control()
+    relax = SolverExplicit(model, scene.solver).relax(a, control, tol=1e-4)
+    result = SolverStatic(model, scene.solver).solve(b, control, tol=1e-6)
+    # The float64 residual floor of this beam is about 1e-7 of its nodal weight (forces of
+    # K h^2 |F| u64 = 7e-14 N against m g = 7e-7 N).
+    assert relax.converged and result.converged and result.residual <= 1e-6
+    tip = np.abs(mesh.points[:, 0] - scene.geometry.length) < 1e-9
+    da = (a.positions() - mesh.points)[tip, 2].mean()
+    db = (b.positions() - mesh.points)[tip, 2].mean()
+    # Reference: relax's remaining error is bounded by its tolerance (measured 0.5 tol on
+    # this beam); Newton's by its residual 1e-8 over the beam's stiffness. 2 tol.
+    assert da == pytest.approx(db, rel=2e-4)
+
+
+def test_newton_equals_relax_on_the_coarse_finger():
+    scene, mesh, model = coarse_finger()
+    probes = make_probes(scene, mesh)
+    explicit, static = SolverExplicit(model, scene.solver), SolverStatic(model, scene.solver)
+    a, b = model.state(), model.state()
+    control = model.control()
+    tips = []
+    for p in (0.0, 4.0e3):
+        control.set_pressure(p)
+        assert explicit.relax(a, control, tol=1e-4).converged
+        result = static.solve(b, control, tol=1e-8)
+        assert result.converged
+        tips.append((probes.read(a.positions())[0], probes.read(b.positions())[0]))
+    (a0, b0), (a1, b1) = tips
+    ua, ub = a1 - a0, b1 - b0
+    # Reference: both solve r(x) = 0 of one discrete model; relax stops with its slowest
+    # mode within about tol of the solution (measured 0.5 tol), Newton at 1e-8.
+    # 11 mm of tip travel; 1e-3 of it allows 2 tol plus float32 rounding of the frames.
+    assert np.linalg.norm(ua - ub) <= 1e-3 * np.linalg.norm(ub)
+    assert ub[2] < -5e-3  # bends toward the bottom face by millimetres
+
+
+def test_contact_tangent_and_two_blocks_pressed_by_a_known_force():
+    from tests.test_contact import moved, two_blocks
+
+    scene, mesh, model, n_a = two_blocks(1.0e-3)
+    X = model.rest_positions_np
+    top = np.flatnonzero((np.arange(len(X)) >= n_a) & (X[:, 2] > X[:, 2].max() - 1e-9))
+    model.constrain(top, "xy")
+    model.set_point_load(top)
+    contact = ContactPenalty(model)
+    static = SolverStatic(model, scene.solver, contact=contact)
+    F = 0.05  # [N], as in tests/test_contact.py
+    control = model.control()
+    control.set_point_force([0.0, 0.0, -F])
+    state = moved(model, n_a, 0.9e-3)
+    result = static.solve(state, control, tol=1e-8)
+    assert result.converged
+    x = state.positions()
+    fc = static._contact_forces(x)
+    # Reference: at equilibrium the contact force on B balances F (B's elastic forces sum
+    # to zero): |sum_B f_c,z - F| <= N_B max|r| = N_B residual f_ref.
+    bound = (model.node_count - n_a) * result.residual * result.reference_force
+    assert fc[n_a:, 2].sum() == pytest.approx(F, abs=bound)
+    assert np.allclose(fc[:n_a].sum(axis=0), -fc[n_a:].sum(axis=0), atol=1e-12)
+    # The device's float32 contact force agrees to its resolution of the skin's closure:
+    # ulp(3 mm) / (delta - d) = 2.3e-10 m / 1.6e-6 m = 1.4e-4 per vertex.
+    assert contact.forces(state)[n_a:, 2].sum() == pytest.approx(F, rel=1e-3)
+    d = contact.distances(state)
+    assert d.min() > 0.0 and np.count_nonzero(d < contact.thickness) >= 16
+    # The Gauss-Newton contact tangent: exact along the normal on a face, so K v matches
+    # the difference of the residual for a motion of B along z (the pairs stay on faces).
+    pressure, f_const = static._loads(control)
+    v = np.zeros_like(x)
+    v[n_a:, 2] = 1.0
+    v[static.ref.fixed] = 0.0
+    eps = 1e-9
+    fd = -(static.residual(x + eps * v, pressure, f_const)
+           - static.residual(x - eps * v, pressure, f_const)) / (2 * eps)
+    kv = (static.tangent(x, pressure) @ v.ravel()).reshape(x.shape)
+    kv[static.ref.fixed] = 0.0
+    # float32 pair weights (u32 = 6e-8) and the dropped curvature (zero on a face).
+    assert np.linalg.norm(kv - fd) <= 1e-3 * np.linalg.norm(fd)
+
+
+def test_same_numbers_twice_and_bad_input():
+    scene, mesh, model = coarse_finger()
+    control = model.control()
+    control.set_pressure(2.0e3)
+    runs = []
+    for _ in range(2):
+        state = model.state()
+        SolverStatic(model, scene.solver).solve(state, control, tol=1e-8)
+        runs.append(state.positions())
+    assert np.array_equal(runs[0], runs[1])
+    state = model.state()
+    x = mesh.points.copy()
+    t = mesh.tets[0]
+    x[t[0]] = x[t[1:]].mean(axis=0) * 2 - x[t[0]]  # reflect one node: element 0 inverts
+    state.set_positions(x)
+    with pytest.raises(SimulationError, match="element"):
+        SolverStatic(model, scene.solver).solve(state, control)
+    with pytest.raises(ValueError, match="substrate"):
+        SolverStatic(model, scene.solver, substrate=object())
+
+
+def test_closest_weights_match_the_kernel_and_the_distance():
+    from tests.test_contact import _closest_kernel, point_triangle_distance
+
+    from warpfinger.solver_static import closest_weights
+
+    rng = np.random.default_rng(3)
+    n = 400
+    p = rng.uniform(-1.0, 2.0, (n, 3))
+    tri = rng.uniform(0.0, 1.0, (n, 3, 3))
+    w = closest_weights(p, tri[:, 0], tri[:, 1], tri[:, 2])
+    w_out = wp.zeros(n, dtype=wp.vec3)
+    d_out = wp.zeros(n, dtype=float)
+    wp.launch(_closest_kernel, dim=n, inputs=[wp.array(p, dtype=wp.vec3),
+                                               wp.array(tri.reshape(-1, 3), dtype=wp.vec3)],
+              outputs=[w_out, d_out])
+    d = np.linalg.norm(p - np.einsum("pi,pij->pj", w, tri), axis=1)
+    exact = np.array([point_triangle_distance(p[i], *tri[i]) for i in range(n)])
+    # Reference: the exact distance (plane or nearest edge); float64 walk to 1e-12, the
+    # float32 kernel's weights to a few u32 (the same regions, so the same point).
+    assert np.allclose(d, exact, rtol=1e-12, atol=1e-12)
+    assert np.all(w >= -1e-12) and np.allclose(w.sum(axis=1), 1.0)
+    assert np.allclose(w, w_out.numpy(), atol=1e-5)
