@@ -228,3 +228,46 @@ def test_closest_weights_match_the_kernel_and_the_distance():
     assert np.allclose(d, exact, rtol=1e-12, atol=1e-12)
     assert np.all(w >= -1e-12) and np.allclose(w.sum(axis=1), 1.0)
     assert np.allclose(w, w_out.numpy(), atol=1e-5)
+
+
+# --- The driver's choice of method ---------------------------------------------------------
+
+
+def test_scene_equilibrium_selects_the_method():
+    from warpfinger.errors import SceneError, WarpfingerError
+    from warpfinger.simulate import CaseRunner
+
+    coarse = ["mesh.max_size_mm=8", "mesh.min_layers=1", "contact.enabled=false"]
+    runs = {}
+    for extra in ([], ['solver.equilibrium="relax"'], ['solver.kind="xpbd"']):
+        scene = load_scene("pneunet", coarse + extra)
+        runs[tuple(extra)] = CaseRunner(scene, build_mesh(scene), stream=None).equilibrium
+    assert list(runs.values()) == ["newton", "relax", "relax"]
+    scene = load_scene("pneunet", coarse + ['solver.kind="xpbd"', 'solver.equilibrium="newton"'])
+    with pytest.raises(WarpfingerError, match="equilibrium"):
+        CaseRunner(scene, build_mesh(scene), stream=None)
+    with pytest.raises(SceneError, match="equilibrium"):
+        load_scene("pneunet", ['solver.equilibrium="direct"'])
+
+
+def test_quasi_static_frames_by_newton_are_linear_in_a_small_load(tmp_path):
+    from warpfinger.cases import plan_cases
+    from warpfinger.runs import load_case
+    from warpfinger.simulate import simulate
+
+    scene = load_scene("cantilever", ["mesh.max_size_mm=5", "mesh.min_layers=1"])
+    summary = simulate(scene, plan_cases(scene, levels=[2e-5]), tmp_path, duration=0.05,
+                       quasi_static=True, stream=None)
+    entry = summary["cases"]["tip20uN"]
+    assert entry["equilibrium"] == "newton" and entry["complete"]
+    case = load_case(tmp_path / "tip20uN.npz")
+    dz = (case["tip_m"] - case["settled_tip_m"])[1:, 2]
+    t = case["time_s"][1:]
+    # Reference: delta = F L^3 / (3 E I) is linear in F, and the ramp makes F linear in t
+    # (0.5 s to 2e-5 N): dz / t is constant. Deflection / L is 3e-4 here, so geometric
+    # nonlinearity is (delta / L)^2 ~ 1e-7; Newton's residual 1e-4 of the load bounds each
+    # frame's error to about 1e-4; float32 storage of positions near 0.1 m adds
+    # ulp(0.1) / dz = 7e-9 / 4e-5 = 2e-4 at the first frame.
+    ratio = dz / t
+    assert np.all(dz < 0.0)
+    assert np.ptp(ratio) <= 1e-3 * np.abs(ratio).max()

@@ -57,9 +57,24 @@ def unwrap(angle: float, previous: float) -> float:
     return previous + (angle - previous + 180.0) % 360.0 - 180.0
 
 
-def sweep(h_mm: float, layers: int, levels_kpa, log=None) -> dict:
+class _Newton:
+    """``SolverStatic.solve`` with ``relax``'s signature and result fields."""
+
+    def __init__(self, model, scene, contact):
+        from warpfinger.solver_static import SolverStatic
+
+        self.static = SolverStatic(model, scene.solver, contact=contact)
+
+    def relax(self, state, control, tol, max_steps=None):
+        r = self.static.solve(state, control, tol=tol)
+        r.steps, r.motion = r.iterations, 0.0
+        return r
+
+
+def sweep(h_mm: float, layers: int, levels_kpa, log=None, equilibrium="newton") -> dict:
     """Quasi-static continuation in pressure, contact on; one row per level."""
-    scene, mesh, model, contact, solver = finger(h_mm, layers)
+    scene, mesh, model, contact, explicit = finger(h_mm, layers)
+    solver = _Newton(model, scene, contact) if equilibrium == "newton" else explicit
     probes = make_probes(scene, mesh)
     pairs = gap_pairs(scene.geometry, mesh.points)
     plain = SolverExplicit(model, scene.solver)
@@ -87,7 +102,7 @@ def sweep(h_mm: float, layers: int, levels_kpa, log=None) -> dict:
             "openings_mm": (opening * 1e3).tolist(),
             "pass_through_mm": contact.penetration(state) * 1e3,
             "min_J": min_volume_ratio(mesh, x),
-            "dt_s": solver.stable_dt(state), "dt_elastic_s": plain.stable_dt(state),
+            "dt_s": explicit.stable_dt(state), "dt_elastic_s": plain.stable_dt(state),
             "steps": result.steps, "converged": bool(result.converged),
             "residual": result.residual, "motion": result.motion,
             "wall_s": time.perf_counter() - t0})
@@ -100,7 +115,7 @@ def sweep(h_mm: float, layers: int, levels_kpa, log=None) -> dict:
               f"{r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
         if log is not None:
             log({"h_mm": h_mm, "row": r})
-    return {"h_mm": h_mm, "layers": layers, "tets": mesh.tet_count,
+    return {"h_mm": h_mm, "layers": layers, "tets": mesh.tet_count, "equilibrium": equilibrium,
             "surface_vertices": contact.vertex_count, "rows": rows, "states": states,
             "thickness_mm": contact.thickness * 1e3, "area_stiffness": contact.area_stiffness,
             "wall_s": time.perf_counter() - start}
@@ -229,8 +244,10 @@ def report(args, sweeps, costs, case, command, machine, cost_mesh=None) -> str:
     base = sweeps[0]
     lines = [f"Command: `{command}` ({machine}). Default finger with the scene's `[contact]` "
              f"(thickness {base['thickness_mm']:g} mm, kappa = {base['area_stiffness']:.3g} "
-             "Pa/m, vertex-triangle penalty, frictionless), quasi-static: relaxed to tol "
-             f"{RELAX_TOL:g} at each level, continuing from the previous one; tip "
+             "Pa/m, vertex-triangle penalty, frictionless), quasi-static: solved to "
+             f"residual {RELAX_TOL:g} at each level ({base.get('equilibrium', 'relax')}: "
+             "Newton iterations or relaxation steps in the steps column), continuing from "
+             "the previous one; tip "
              "displacement and bending angle (bottom centre line at the tip, from +x toward "
              "-z) from the settled state; gaps = openings of the six gaps (2.5 mm at rest, "
              "touching at the contact thickness); pass-through = deepest surface vertex "
@@ -244,7 +261,7 @@ def report(args, sweeps, costs, case, command, machine, cost_mesh=None) -> str:
                          else "."), ""]
         lines += [
                   "| p [kPa] | tip dx [mm] | tip dz [mm] | angle [deg] | min gap [mm] | "
-                  "pass-through [mm] | min J | dt / dt_elastic | relax steps | wall [s] |",
+                  "pass-through [mm] | min J | dt / dt_elastic | steps | wall [s] |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for r in s["rows"]:
             if "failure" in r:
@@ -336,6 +353,8 @@ def main(argv=None) -> int:
     ap.add_argument("--layers", type=int, default=2)
     ap.add_argument("--levels-kpa", type=float, nargs="*", default=list(DEFAULT_LEVELS))
     ap.add_argument("--no-case", action="store_true", help="skip the 19 kPa case")
+    ap.add_argument("--equilibrium", choices=("newton", "relax"), default="newton",
+                    help="static solver of the quasi-static levels (default newton)")
     ap.add_argument("--no-cost", action="store_true", help="skip the cost measurement")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     ap.add_argument("--load", nargs="*", default=None, metavar="FILE[:LAYERS]",
@@ -384,8 +403,8 @@ def main(argv=None) -> int:
                              int(f.rpartition(":")[2]) if ":" in f else args.layers)
                   for f in args.load]
     else:
-        sweeps = [dict(sweep(h, args.layers, args.levels_kpa, log), command=command)
-                  for h in args.finger_mm]
+        sweeps = [dict(sweep(h, args.layers, args.levels_kpa, log, args.equilibrium),
+                       command=command) for h in args.finger_mm]
     case, states = None, []
     if not args.no_case and args.case_cache is not None and args.case_cache.exists():
         with np.load(args.case_cache) as f:

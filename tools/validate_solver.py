@@ -58,13 +58,28 @@ def cantilever(h_mm: float, volumetric: str) -> dict:
             "wall_s": wall}
 
 
-def finger_sweep(h_mm: float, layers: int, pressures_kpa) -> dict:
+class _Newton:
+    """``SolverStatic.solve`` with ``relax``'s signature and result fields."""
+
+    def __init__(self, model, scene):
+        from warpfinger.solver_static import SolverStatic
+
+        self.static = SolverStatic(model, scene.solver)
+
+    def relax(self, state, control, tol):
+        r = self.static.solve(state, control, tol=tol)
+        r.steps = r.iterations
+        return r
+
+
+def finger_sweep(h_mm: float, layers: int, pressures_kpa, equilibrium="newton") -> dict:
     """Quasi-static tip displacement and gap openings of the finger, contact off."""
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
                                    "contact.enabled=false"])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
-    solver = SolverExplicit(model, scene.solver)
+    solver = (_Newton(model, scene) if equilibrium == "newton"
+              else SolverExplicit(model, scene.solver))
     probes = make_probes(scene, mesh)
     pairs = gap_pairs(scene.geometry, mesh.points)
     state, control = model.state(), model.control()
@@ -105,6 +120,8 @@ def main(argv=None) -> int:
     ap.add_argument("--element-mm", type=float, nargs="*", default=[2.5])
     ap.add_argument("--finger-mm", type=float, nargs="*", default=[3.0, 2.0])
     ap.add_argument("--finger-layers", type=int, default=2)
+    ap.add_argument("--equilibrium", choices=("newton", "relax"), default="newton",
+                    help="static solver of the finger levels (default newton)")
     ap.add_argument("--pressures-kpa", type=float, nargs="*",
                     default=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0])
     args = ap.parse_args(argv)
@@ -136,9 +153,11 @@ def main(argv=None) -> int:
         write_section("Explicit solver: cantilever against beam theory", "\n".join(lines) + "\n")
 
     if args.finger_mm:
-        sweeps = [finger_sweep(h, args.finger_layers, args.pressures_kpa) for h in args.finger_mm]
+        sweeps = [finger_sweep(h, args.finger_layers, args.pressures_kpa, args.equilibrium)
+                  for h in args.finger_mm]
         lines = [f"Command: `{command}` ({machine}). Default finger, contact off, quasi-static "
-                 f"(relax tol {RELAX_TOL}), {args.finger_layers} elements through the walls; "
+                 f"({args.equilibrium}, residual tol {RELAX_TOL}), {args.finger_layers} "
+                 "elements through the walls; "
                  "tip displacement from the settled state; min gap = smallest opening of "
                  "the six gaps (2.5 mm at rest).", "",
                  "| p [kPa] | " + " | ".join(f"tip dz, h {s['h_mm']:g} mm [mm] | min gap [mm]"

@@ -436,6 +436,12 @@ class SolverConfig:
     """Mass-proportional damping rate alpha [1/s] (force -alpha m v)."""
     quasi_static: bool = _key("quasi_static", bool, default=False)
     """Relax to equilibrium at each output frame instead of integrating inertia."""
+    equilibrium: str = _key("equilibrium", str, rule=choice("auto", "newton", "relax"),
+                            default="auto")
+    """Method of the settle and quasi-static solves: ``newton`` (``SolverStatic``, exact
+    tangent, sparse LU), ``relax`` (the solver's damped dynamic relaxation), ``auto``:
+    newton for the explicit solver without substrates, else relax (XPBD's equilibrium is
+    its own fixed point, and the substrate strip has no tangent)."""
     xpbd_iterations: int = _key("xpbd_iterations", int, rule=AT_LEAST_ONE, default=2)
     """XPBD (``kind = "xpbd"``): Gauss-Seidel sweeps over all constraints per substep."""
     xpbd_substeps: int = _key("xpbd_substeps_per_frame", int, rule=NONNEG, default=0)

@@ -32,6 +32,32 @@ force over the largest nodal load (gravity, pressure or tip force)."""
 
 
 @dataclass
+class Equilibrium:
+    """Outcome of a settle or quasi-static solve, whichever method ran it."""
+
+    method: str
+    """``newton`` or ``relax``."""
+    steps: int
+    """Newton iterations, or relaxation steps."""
+    residual: float
+    """Largest free-node residual force over the reference force [-]."""
+    motion: float
+    """Relaxation only: the last window's motion bound [-] (0 for Newton)."""
+    converged: bool
+
+
+def _equilibrium_method(scene, substrate) -> str:
+    method = scene.solver.equilibrium
+    if method == "auto":
+        return "newton" if scene.solver.kind == "explicit" and substrate is None else "relax"
+    if method == "newton" and (scene.solver.kind != "explicit" or substrate is not None):
+        what = "the xpbd solver" if scene.solver.kind != "explicit" else "[substrate] strips"
+        raise WarpfingerError(f"solver.equilibrium = \"newton\" is not available with {what} "
+                              "(no tangent); use \"relax\" or \"auto\"")
+    return method
+
+
+@dataclass
 class Recording:
     """Frames of one case, appended one by one (lists until :meth:`arrays`)."""
 
@@ -74,6 +100,12 @@ class CaseRunner:
         else:
             self.solver = SolverExplicit(self.model, scene.solver, contact=self.contact,
                                          substrate=self.substrate)
+        self.equilibrium = _equilibrium_method(scene, self.substrate)
+        self.static = None
+        if self.equilibrium == "newton":
+            from warpfinger.solver_static import SolverStatic
+
+            self.static = SolverStatic(self.model, scene.solver, contact=self.contact)
         self.node_mass = self.model.node_mass.numpy().astype(np.float64)
         self.gravity = np.asarray(scene.gravity.acceleration, dtype=np.float64)
         self.surface_ids, self.surface_faces = _surface_subset(mesh)
@@ -121,7 +153,7 @@ class CaseRunner:
         if self._settled is None:
             state, control = self.model.state(), self.model.control()
             self._apply(control, None, 0.0)
-            result = self.solver.relax(state, control, tol=RELAX_TOL)
+            result = self.equilibrate(state, control)
             self.solver.check(state, 0, 0.0)
             if not result.converged:
                 raise WarpfingerError(
@@ -130,6 +162,17 @@ class CaseRunner:
                     "coarser mesh")
             self._settled, self._settle_result = state, result
         return self._settle_result
+
+    def equilibrate(self, state, control) -> Equilibrium:
+        """Static equilibrium under ``control`` in place on ``state``, by the scene's
+        ``solver.equilibrium`` method (see :class:`warpfinger.scene.SolverConfig`)."""
+        if self.static is None:
+            r = self.solver.relax(state, control, tol=RELAX_TOL)
+            return Equilibrium("relax", int(r.steps), float(r.residual), float(r.motion),
+                               bool(r.converged))
+        r = self.static.solve(state, control, tol=RELAX_TOL)
+        return Equilibrium("newton", int(r.iterations), float(r.residual), 0.0,
+                           bool(r.converged))
 
     # --- one case -----------------------------------------------------------------------
 
@@ -147,7 +190,7 @@ class CaseRunner:
         duration = spec.schedule.duration_s if self.duration is None else self.duration
         frame_count = int(math.floor(duration * rate + 1e-9)) + 1
         rec = Recording()
-        stats = {"steps": 0, "settle_steps": int(settle.steps),
+        stats = {"steps": 0, "equilibrium": settle.method, "settle_steps": int(settle.steps),
                  "settle_residual": float(settle.residual),
                  "settle_motion": float(settle.motion), "dt_min_s": math.inf,
                  "dt_max_s": 0.0, "relax_steps": 0}
@@ -160,7 +203,7 @@ class CaseRunner:
                 t_frame = frame / rate
                 if self.quasi_static:
                     value = self._apply(control, spec, t_frame)
-                    result = solver.relax(a, control, tol=RELAX_TOL)
+                    result = self.equilibrate(a, control)
                     stats["relax_steps"] += int(result.steps)
                     if not result.converged:
                         raise WarpfingerError(

@@ -488,8 +488,9 @@ class SolverStatic:
                     raise SimulationError(
                         f"static solve: Newton failed at load fraction {lam:.4g} (increment "
                         f"below {self.min_increment:.3g}). Hint: the equilibrium may be "
-                        "unstable (snap-through, wall contact); use the explicit solver's "
-                        "relax", step=iterations, time=0.0)
+                        "unstable (snap-through); run the case transient, or relax it by "
+                        "damped dynamics (solver.equilibrium = \"relax\")",
+                        step=iterations, time=0.0)
         residual = measure(res(x))
         self._store(state, x)
         return StaticResult(iterations, residual, residual <= tol, f_ref, increments, walls)
