@@ -36,7 +36,6 @@ force, as ``relax`` uses), checked on the true residual (lambda = 1).
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass
 
