@@ -311,6 +311,27 @@ def contact_pair_kernel(
 
 
 @wp.kernel
+def clearance_kernel(
+    mesh: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    rest: wp.array(dtype=wp.vec3),
+    tris: wp.array2d(dtype=wp.int32),
+    radius: float,
+    exclusion: float,
+    face: wp.array(dtype=wp.int32),
+    weights: wp.array(dtype=wp.vec3),
+    distance: wp.array(dtype=float),
+):
+    """Nearest admissible triangle of each surface vertex within ``radius`` [m] (BVH):
+    face (-1 if none), closest-point weights and distance [m]."""
+    s = wp.tid()
+    t, w, d, d0 = nearest_face(mesh, s, radius, points, rest, tris, exclusion)
+    face[s] = t
+    weights[s] = w
+    distance[s] = d
+
+
+@wp.kernel
 def contact_energy_kernel(
     mesh: wp.uint64,
     points: wp.array(dtype=wp.vec3),

@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     judge = SolverStatic(model, scene.solver, contact=c_ref)
     tight = SolverStatic(model, scene.solver, contact=c_ref)
     s_relax, s_newton, s_tight = model.state(), model.state(), model.state()
-    control = model.control()
+    control, previous = model.control(), None
     rows = []
     for p in [0.0, *args.levels_kpa]:
         control.set_pressure(p * 1e3)
@@ -74,14 +74,17 @@ def main(argv=None) -> int:
         def on_iteration(info, start=t0):
             trace.append((time.perf_counter() - start, info["residual"]))
 
-        rn = newton.solve(s_newton, control, tol=1e-8, on_iteration=on_iteration)
+        rn = newton.solve(s_newton, control, tol=1e-8, on_iteration=on_iteration,
+                          previous=previous)
         t_newton_tight = time.perf_counter() - t0
         reached = [(t, r * rn.reference_force) for t, r in trace
                    if r * rn.reference_force <= r_relax]
         t_newton = reached[0][0] if reached else float("nan")
         its_same = next((i + 1 for i, (t, r) in enumerate(trace)
                          if r * rn.reference_force <= r_relax), None)
-        tight.solve(s_tight, control, tol=1e-8)
+        tight.solve(s_tight, control, tol=1e-8, previous=previous)
+        previous = model.control()
+        previous.pressure.assign(control.pressure)
         tips = [probes.read(s.positions())[0] for s in (s_relax, s_newton, s_tight)]
         # Displacements from the settled state (the settle's own: from the rest shape).
         base = [probes.read(mesh.points)[0]] * 3 if p == 0.0 else settled

@@ -18,6 +18,7 @@ import math
 from pathlib import Path
 import platform
 import sys
+from types import SimpleNamespace
 import time
 
 import numpy as np
@@ -45,6 +46,10 @@ def finger(h_mm: float, layers: int, extra=()):
     return scene, mesh, model, contact, SolverExplicit(model, scene.solver, contact=contact)
 
 
+def _count(steps) -> str:
+    return f"{steps:,}" if isinstance(steps, int) else str(steps)
+
+
 def tip_angle_deg(line: np.ndarray) -> float:
     """Direction of the bottom centre line at the tip in the x-z plane [deg], from +x
     toward -z (toward the bottom face): 0 straight, 90 pointing down, 180 curled back."""
@@ -60,21 +65,37 @@ def unwrap(angle: float, previous: float) -> float:
 class _Newton:
     """``SolverStatic.solve`` with ``relax``'s signature and result fields."""
 
-    def __init__(self, model, scene, contact):
+    def __init__(self, model, scene, contact, explicit):
         from warpfinger.solver_static import SolverStatic
 
         self.static = SolverStatic(model, scene.solver, contact=contact)
+        self.explicit = explicit
+        self.previous = None
 
     def relax(self, state, control, tol, max_steps=None):
-        r = self.static.solve(state, control, tol=tol)
-        r.steps, r.motion = r.iterations, 0.0
+        """Solve from the previous call's loads (the load path; none for the settle)."""
+        from warpfinger.solver_static import NewtonFailure
+
+        try:
+            r = self.static.solve(state, control, tol=tol, previous=self.previous)
+            r.steps = r.iterations
+        except NewtonFailure as exc:  # a limit point: relax from the last equilibrium
+            print(f"  {exc}; relaxing from there", file=sys.stderr, flush=True)
+            x = self.explicit.relax(state, control, tol=tol)
+            r = SimpleNamespace(steps=f"newton+{x.steps:,} relax", converged=x.converged,
+                                residual=x.residual, motion=x.motion)
+        if self.previous is None:
+            self.previous = self.static.model.control()
+        self.previous.pressure.assign(control.pressure)
+        self.previous.point_force.assign(control.point_force)
+        r.motion = getattr(r, "motion", 0.0)
         return r
 
 
 def sweep(h_mm: float, layers: int, levels_kpa, log=None, equilibrium="newton") -> dict:
     """Quasi-static continuation in pressure, contact on; one row per level."""
     scene, mesh, model, contact, explicit = finger(h_mm, layers)
-    solver = _Newton(model, scene, contact) if equilibrium == "newton" else explicit
+    solver = _Newton(model, scene, contact, explicit) if equilibrium == "newton" else explicit
     probes = make_probes(scene, mesh)
     pairs = gap_pairs(scene.geometry, mesh.points)
     plain = SolverExplicit(model, scene.solver)
@@ -271,7 +292,7 @@ def report(args, sweeps, costs, case, command, machine, cost_mesh=None) -> str:
                 f"| {r['p_kpa']:g} | {r['tip_dx_mm']:+.2f} | {r['tip_dz_mm']:+.2f} | "
                 f"{r['angle_deg']:.1f} | {min(r['openings_mm']):.3f} | "
                 f"{r['pass_through_mm']:.3f} | {r['min_J']:.3f} | "
-                f"{r['dt_s'] / r['dt_elastic_s']:.2f} | {r['steps']:,}"
+                f"{r['dt_s'] / r['dt_elastic_s']:.2f} | {_count(r['steps'])}"
                 f"{'' if r['converged'] else ' (not converged)'} | {r['wall_s']:.0f} |")
         closes = closure_pressures(s["rows"], s["thickness_mm"])
         top = max(r["p_kpa"] for r in s["rows"] if "openings_mm" in r)

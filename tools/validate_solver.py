@@ -16,6 +16,7 @@ import argparse
 import math
 import platform
 import sys
+from types import SimpleNamespace
 import time
 
 import numpy as np
@@ -65,10 +66,24 @@ class _Newton:
         from warpfinger.solver_static import SolverStatic
 
         self.static = SolverStatic(model, scene.solver)
+        self.explicit = SolverExplicit(model, scene.solver)
+        self.previous = None
 
     def relax(self, state, control, tol):
-        r = self.static.solve(state, control, tol=tol)
-        r.steps = r.iterations
+        """Solve from the previous call's loads (the load path; none for the settle)."""
+        from warpfinger.solver_static import NewtonFailure
+
+        try:
+            r = self.static.solve(state, control, tol=tol, previous=self.previous)
+            r.steps = r.iterations
+        except NewtonFailure as exc:  # a limit point: relax from the last equilibrium
+            print(f"  {exc}; relaxing from there", file=sys.stderr, flush=True)
+            x = self.explicit.relax(state, control, tol=tol)
+            r = SimpleNamespace(steps=f"newton+{x.steps:,} relax", converged=x.converged,
+                                residual=x.residual, motion=x.motion)
+        if self.previous is None:
+            self.previous = self.static.model.control()
+        self.previous.pressure.assign(control.pressure)
         return r
 
 

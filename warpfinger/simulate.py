@@ -163,14 +163,26 @@ class CaseRunner:
             self._settled, self._settle_result = state, result
         return self._settle_result
 
-    def equilibrate(self, state, control) -> Equilibrium:
+    def equilibrate(self, state, control, previous=None) -> Equilibrium:
         """Static equilibrium under ``control`` in place on ``state``, by the scene's
-        ``solver.equilibrium`` method (see :class:`warpfinger.scene.SolverConfig`)."""
+        ``solver.equilibrium`` method (see :class:`warpfinger.scene.SolverConfig`);
+        ``previous``: the loads ``state`` is in equilibrium under (Newton follows the load
+        path from them)."""
         if self.static is None:
             r = self.solver.relax(state, control, tol=RELAX_TOL)
             return Equilibrium("relax", int(r.steps), float(r.residual), float(r.motion),
                                bool(r.converged))
-        r = self.static.solve(state, control, tol=RELAX_TOL)
+        from warpfinger.solver_static import NewtonFailure
+
+        try:
+            r = self.static.solve(state, control, tol=RELAX_TOL, previous=previous)
+        except NewtonFailure:
+            # Past a limit point of the load path (a chamber snapping through) there is no
+            # nearby equilibrium to continue to; damped dynamics finds the one beyond,
+            # starting from the last equilibrium Newton reached.
+            r = self.solver.relax(state, control, tol=RELAX_TOL)
+            return Equilibrium("newton+relax", int(r.steps), float(r.residual),
+                               float(r.motion), bool(r.converged))
         return Equilibrium("newton", int(r.iterations), float(r.residual), 0.0,
                            bool(r.converged))
 
@@ -180,7 +192,7 @@ class CaseRunner:
         """Simulate one case; return its arrays (docs/run-format.md) and statistics."""
         solver, model = self.solver, self.model
         a, b = model.state(), model.state()
-        control = model.control()
+        control, previous = model.control(), model.control()
         started = time.perf_counter()
         settle = self.settle()
         a.assign(self._settled)
@@ -202,8 +214,10 @@ class CaseRunner:
             for frame in range(1, frame_count):
                 t_frame = frame / rate
                 if self.quasi_static:
+                    for name in ("pressure", "point_force", "target"):
+                        getattr(previous, name).assign(getattr(control, name))
                     value = self._apply(control, spec, t_frame)
-                    result = self.equilibrate(a, control)
+                    result = self.equilibrate(a, control, previous)
                     stats["relax_steps"] += int(result.steps)
                     if not result.converged:
                         raise WarpfingerError(

@@ -51,6 +51,11 @@ _H = 1.0e-30
 """Complex step [m]: far below any length, so Im f(x + i h) / h is f'(x) to rounding."""
 
 
+class NewtonFailure(SimulationError):
+    """The load path could not be followed (a limit point, e.g. a chamber snapping to a
+    ballooned shape); ``state`` holds the last equilibrium reached on the way."""
+
+
 @dataclass
 class StaticResult:
     """Outcome of :meth:`SolverStatic.solve`."""
@@ -331,6 +336,39 @@ class SolverStatic:
         self._pair_cache = (key, out)
         return out
 
+    def _contact_step_limit(self, x, step) -> float:
+        """Largest alpha <= 1 that moves no surface vertex through its nearest triangle.
+
+        A penalty acts only inside the contact thickness, so one Newton step can carry a
+        wall through its neighbour (measured: a 1.3 mm gap crossed in one step on the
+        coarse finger). For each surface vertex s and the nearest admissible triangle
+        within reach of the step (at distance d_s, closest point c = sum w_i x_i), the
+        step moves s toward c by m_s = -(dx_s - sum w_i dx_i) . (x_s - c) / d_s;
+        alpha m_s <= 0.9 d_s keeps s on its side of that triangle. (Not a full continuous collision check: a
+        triangle farther than the nearest one could be crossed by a large step.)
+        """
+        if self.contact is None:
+            return 1.0
+        nodes = self.contact.surface_nodes
+        reach = float(np.linalg.norm(step[nodes], axis=1).max()) * 2.0
+        if reach <= 0.0:
+            return 1.0
+        self._scratch.set_positions(x)
+        face, w, dist = self.contact.clearance(self._scratch, reach + self.contact.thickness)
+        near = np.flatnonzero(face >= 0)
+        if len(near) == 0:
+            return 1.0
+        tri = nodes[self.contact.surface_tris[face[near]]]
+        rel = step[nodes[near]] - np.einsum("pi,pij->pj", w[near], step[tri])
+        gap = x[nodes[near]] - np.einsum("pi,pij->pj", w[near], x[tri])
+        normal = gap / np.maximum(np.linalg.norm(gap, axis=1), 1e-15)[:, None]
+        # Only the approach along x_s - c closes the distance (sliding along the
+        # triangle does not, and a vertex in contact slides a lot in a step).
+        m = np.maximum(-np.einsum("ij,ij->i", rel, normal), 0.0)
+        with np.errstate(divide="ignore"):
+            limit = np.where(m > 0.0, 0.9 * dist[near] / m, np.inf)
+        return float(min(1.0, limit.min()))
+
     def _contact_forces(self, x):
         s, tri, w, k, gap, n = self._contact_pairs(x)
         fs = (k * gap)[:, None] * n
@@ -367,20 +405,27 @@ class SolverStatic:
         return float(ratio[k]), k
 
     def solve(self, state: State, control: Control, tol: float = 1e-6, *,
-              on_iteration=None) -> StaticResult:
+              previous: Control | None = None, on_iteration=None) -> StaticResult:
         """Static equilibrium under ``control``, in place on ``state`` (zero velocity).
 
         Args:
             state: Start positions; hold the equilibrium on return.
             control: Loads and targets.
             tol: max |r| over free components / reference force to reach.
+            previous: Loads under which ``state`` is (nearly) in equilibrium, e.g. the
+                previous quasi-static frame's: the solve then follows the physical load
+                path, pressure and point force linear in lambda from these to
+                ``control``'s (plus the homotopy shift of what remains out of balance).
+                Without it the loads are applied at once and only the shift is
+                followed, which is right from the rest shape but can cross unstable
+                states when pressure is raised (dead loads holding the walls in).
             on_iteration: Called with a dict (iteration, lambda, residual, step) after
                 every accepted Newton step.
 
         Raises:
-            SimulationError: if the homotopy increment falls below ``min_increment``
-                (the last accepted state is left in ``state``), or an element of the
-                start is inverted.
+            NewtonFailure: if the increment falls below ``min_increment`` (the last
+                accepted state, an equilibrium part of the way, is left in ``state``).
+            SimulationError: if an element of the start is inverted.
         """
         ref = self.ref
         walls = {"assembly": 0.0, "solve": 0.0, "residual": 0.0}
@@ -388,23 +433,25 @@ class SolverStatic:
         target = control.target.numpy().astype(np.float64)
         x[ref.fixed] = target[ref.fixed]
         pressure, f_const = self._loads(control)
+        p_prev, f_prev = (pressure, f_const) if previous is None else self._loads(previous)
         ratio, bad = self._min_volume_ratio(x)
         if ratio <= 0.0:
             raise SimulationError(f"static solve: element {bad} of the start is inverted "
                                   f"(J = {ratio:.4g})", step=0, time=0.0, element=bad)
 
-        def res(y):
+        def res(y, loads=(pressure, f_const)):
             t0 = time.perf_counter()
-            out = self.residual(y, pressure, f_const)
+            out = self.residual(y, *loads)
             walls["residual"] += time.perf_counter() - t0
             return out
 
-        r_start = res(x)
+        r_target = res(x)
+        r_start = r_target if previous is None else res(x, (p_prev, f_prev))
         f_ext = np.abs(f_const)
         if len(ref.faces):
             f_ext = np.maximum(f_ext, np.abs(pressure_forces(ref, x, pressure)))
         f_ref = max(float(np.max(np.linalg.norm(f_ext, axis=1), initial=0.0)),
-                    float(np.max(np.linalg.norm(r_start, axis=1), initial=0.0)))
+                    float(np.max(np.linalg.norm(r_target, axis=1), initial=0.0)))
         if f_ref == 0.0:
             f_ref = 1.0
         free = self.free
@@ -414,25 +461,27 @@ class SolverStatic:
 
         size = float(np.ptp(self.model.rest_positions_np, axis=0).max())
         lam, dlam, iterations, increments = 0.0, 1.0, 0, 0
-        residual = measure(r_start)
+        residual = measure(r_target)
         if residual <= tol:
             self._store(state, x)
             return StaticResult(0, residual, True, f_ref, 0, walls)
         while lam < 1.0:
             goal = min(1.0, lam + dlam)
             shift = (1.0 - goal) * r_start
+            loads = ((1.0 - goal) * p_prev + goal * pressure,
+                     (1.0 - goal) * f_prev + goal * f_const)
 
             def merit(y):
                 t0 = time.perf_counter()
-                out = self.energy(y, pressure, f_const) + float(np.sum(shift * y))
+                out = self.energy(y, *loads) + float(np.sum(shift * y))
                 walls["residual"] += time.perf_counter() - t0
                 return out
 
             y, ok, its = x.copy(), False, 0
-            r, pi = res(y) - shift, merit(y)
+            r, pi = res(y, loads) - shift, merit(y)
             for its in range(1, self.max_iterations + 1):
                 t0 = time.perf_counter()
-                K, B = self.tangent_parts(y, pressure)
+                K, B = self.tangent_parts(y, loads[0])
                 K = K.tocsr()[free][:, free]
                 B = None if B is None else B[:, free]
                 walls["assembly"] += time.perf_counter() - t0
@@ -446,7 +495,7 @@ class SolverStatic:
                 step[free] = d
                 step = step.reshape(x.shape)
                 slope = float(np.dot(r.ravel()[free], d))      # -dPi/dalpha at alpha = 0
-                alpha, accepted = 1.0, False
+                alpha, accepted = self._contact_step_limit(y, step), False
                 while alpha >= 2.0 ** -12:
                     trial = y + alpha * step
                     if self._min_volume_ratio(trial)[0] > 0.0:
@@ -462,7 +511,7 @@ class SolverStatic:
                 if not accepted:
                     break
                 y, pi = trial, pi_trial
-                r = res(y) - shift
+                r = res(y, loads) - shift
                 true_residual = measure(r + shift)
                 if on_iteration is not None:
                     on_iteration({"iteration": iterations, "lambda": goal,
@@ -484,7 +533,7 @@ class SolverStatic:
                 dlam *= 0.5
                 if dlam < self.min_increment:
                     self._store(state, x)
-                    raise SimulationError(
+                    raise NewtonFailure(
                         f"static solve: Newton failed at load fraction {lam:.4g} (increment "
                         f"below {self.min_increment:.3g}). Hint: the equilibrium may be "
                         "unstable (snap-through); run the case transient, or relax it by "
