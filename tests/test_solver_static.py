@@ -197,8 +197,9 @@ def test_same_numbers_twice_and_bad_input():
     assert np.array_equal(runs[0], runs[1])
     state = model.state()
     x = mesh.points.copy()
-    t = mesh.tets[0]
-    x[t[0]] = x[t[1:]].mean(axis=0) * 2 - x[t[0]]  # reflect one node: element 0 inverts
+    free_tets = np.flatnonzero(~np.isin(mesh.tets, mesh.fixed_nodes).any(axis=1))
+    t = mesh.tets[free_tets[0]]  # away from the clamp (held nodes go back to the target)
+    x[t[0]] = x[t[1:]].mean(axis=0) * 2 - x[t[0]]  # reflected through the face: inverted
     state.set_positions(x)
     with pytest.raises(SimulationError, match="element"):
         SolverStatic(model, scene.solver).solve(state, control)
