@@ -219,6 +219,9 @@ class CaseRunner:
                     value = self._apply(control, spec, t_frame)
                     result = self.equilibrate(a, control, previous)
                     stats["relax_steps"] += int(result.steps)
+                    if result.method == "newton+relax":
+                        stats["frames_relaxed_past_limit"] = (
+                            stats.get("frames_relaxed_past_limit", 0) + 1)
                     if not result.converged:
                         raise WarpfingerError(
                             f"frame {frame} (t = {t_frame:g} s, load {value:g}): the "

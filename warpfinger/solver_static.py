@@ -65,7 +65,7 @@ class StaticResult:
     residual: float
     """Final max |r| over free components / ``reference_force`` [-]."""
     converged: bool
-    """Whether the residual reached ``tol``."""
+    """Whether the residual reached ``tol`` (or its float64 rounding floor, see ``solve``)."""
     reference_force: float
     """Reference force [N] (see the module docstring)."""
     increments: int
@@ -460,7 +460,7 @@ class SolverStatic:
             return float(np.max(np.abs(r), initial=0.0)) / f_ref
 
         size = float(np.ptp(self.model.rest_positions_np, axis=0).max())
-        lam, dlam, iterations, increments = 0.0, 1.0, 0, 0
+        lam, dlam, iterations, increments, at_floor = 0.0, 1.0, 0, 0, False
         residual = measure(r_target)
         if residual <= tol:
             self._store(state, x)
@@ -523,7 +523,7 @@ class SolverStatic:
                     # The step no longer moves a coordinate by more than a few float64
                     # ulps: the residual sits at its rounding floor (a beam under
                     # g = 0.005 m/s^2: floor 1e-7 of the nodal weight), tol or not.
-                    ok = True
+                    ok, at_floor = True, goal == 1.0
                     break
             if ok:
                 x, lam, increments = y, goal, increments + 1
@@ -541,7 +541,8 @@ class SolverStatic:
                         step=iterations, time=0.0)
         residual = measure(res(x))
         self._store(state, x)
-        return StaticResult(iterations, residual, residual <= tol, f_ref, increments, walls)
+        return StaticResult(iterations, residual, residual <= tol or at_floor, f_ref,
+                            increments, walls)
 
     def _descent(self, K, B, r):
         """Newton step (K + B^T D B) d = r, or with mu diag added (mu up 10x from 1e-4)
