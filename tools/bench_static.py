@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     tight = SolverStatic(model, scene.solver, contact=c_ref)
     s_relax, s_newton, s_tight = model.state(), model.state(), model.state()
     control, previous = model.control(), None
-    rows = []
+    rows, settled = [], None
     for p in [0.0, *args.levels_kpa]:
         control.set_pressure(p * 1e3)
         pressure, f_const = judge._loads(control)
