@@ -22,12 +22,20 @@
 - the linear systems are solved by sparse LU (``scipy.sparse.linalg.splu``) on the free
   components.
 
-Globalisation: a Newton homotopy. With r0 = r(x_start), the solve follows
-r(x) - (1 - lambda) r0 = 0 from lambda = 0 (solved by x_start) to 1, in increments that
-halve when Newton fails (line search exhausted, an element inverted, or no convergence in
-``max_iterations``) and double after a quick success; each Newton step backtracks on
-|r| until it decreases (Armijo on the merit |r|^2 / 2, whose slope along the Newton step
-is -|r|^2). No load path has to be supplied and the start need not be in equilibrium.
+Globalisation. Each Newton step backtracks until the total potential decreases enough
+(Armijo; the system is conservative, follower pressure on a closed cavity having the
+potential -p V), after a contact step limit: no surface vertex may move through its
+nearest triangle in one step (a penalty acts only inside the contact thickness, and a
+full step could carry a wall through its neighbour). The loads follow a path: from the
+``previous`` loads (a quasi-static frame's predecessor) linearly to the new ones, with a
+Newton homotopy r(x) - (1 - lambda) r0 = 0 (r0 what is out of balance at the start, under
+the previous loads) on top, so that lambda = 0 is solved by the start; without
+``previous`` (the settle from the rest shape) only the homotopy is followed. Increments
+halve when Newton fails (line search exhausted, an element would invert, no descent
+direction, or no convergence in ``max_iterations``) and double after a quick success.
+Where they fall below ``min_increment`` (at a limit point of the path, where a chamber
+snaps through, or where the set of touching pairs keeps changing within a step)
+:class:`NewtonFailure` is raised with the last equilibrium reached in place.
 
 Convergence: max over free components of |r| below ``tol`` times the reference force
 (the larger of the largest external nodal load and the largest initial out-of-balance
