@@ -32,14 +32,15 @@ from validation_md import write_section
 RELAX_TOL = 1e-3
 
 
-def cantilever(h_mm: float, volumetric: str) -> dict:
-    """Relaxed tip deflection of the cantilever scene at grid spacing h_mm."""
+def cantilever(h_mm: float, volumetric: str, equilibrium: str = "newton") -> dict:
+    """Static tip deflection of the cantilever scene at grid spacing h_mm."""
     layers = max(1, round(5.0 / h_mm))
     scene = load_scene("cantilever", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
                                       f'solver.volumetric="{volumetric}"'])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
-    solver = SolverExplicit(model, scene.solver)
+    solver = (_Newton(model, scene) if equilibrium == "newton"
+              else SolverExplicit(model, scene.solver))
     state = model.state()
     start = time.perf_counter()
     result = solver.relax(state, model.control(), tol=RELAX_TOL)
@@ -144,17 +145,18 @@ def main(argv=None) -> int:
     command = "python tools/validate_solver.py " + " ".join(sys.argv[1:])
 
     if args.cantilever_mm or args.element_mm:
-        rows = [cantilever(h, "nodal") for h in args.cantilever_mm]
-        rows += [cantilever(h, "element") for h in args.element_mm]
+        rows = [cantilever(h, "nodal", args.equilibrium) for h in args.cantilever_mm]
+        rows += [cantilever(h, "element", args.equilibrium) for h in args.element_mm]
         lines = [f"Command: `{command}` ({machine}). Cantilever scene, g = 0.005 m/s^2, "
-                 "nu = 0.49, relaxed to tol 1e-3. delta_T is Timoshenko "
-                 "(Euler-Bernoulli q L^4 / (8 E I) plus q L^2 / (2 kappa G A)).", "",
+                 f"nu = 0.49, static ({args.equilibrium}) to residual {RELAX_TOL:g}. "
+                 "delta_T is Timoshenko (Euler-Bernoulli q L^4 / (8 E I) plus "
+                 "q L^2 / (2 kappa G A)).", "",
                  "| h [mm] | layers | tets | volumetric | delta [mm] | delta_EB [mm] | "
-                 "delta / delta_T | relax steps | wall [s] |", "|---|---|---|---|---|---|---|---|---|"]
+                 "delta / delta_T | steps | wall [s] |", "|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
             lines.append(f"| {r['h_mm']:.3g} | {r['layers']} | {r['tets']:,} | {r['volumetric']} "
                          f"| {r['delta_mm']:.5f} | {r['eb_mm']:.5f} | {r['ratio']:.4f} | "
-                         f"{r['steps']:,}{'' if r['converged'] else ' (not converged)'} | "
+                         f"{r['steps']}{'' if r['converged'] else ' (not converged)'} | "
                          f"{r['wall_s']:.0f} |")
         nodal = [r for r in rows if r["volumetric"] == "nodal"]
         orders = []

@@ -352,8 +352,9 @@ class SolverStatic:
         coarse finger). For each surface vertex s and the nearest admissible triangle
         within reach of the step (at distance d_s, closest point c = sum w_i x_i), the
         step moves s toward c by m_s = -(dx_s - sum w_i dx_i) . (x_s - c) / d_s;
-        alpha m_s <= 0.9 d_s keeps s on its side of that triangle. (Not a full continuous collision check: a
-        triangle farther than the nearest one could be crossed by a large step.)
+        alpha m_s <= 0.9 d_s keeps s on its side of that triangle. (Not a full continuous
+        collision check: a triangle farther than the nearest one could be crossed by a
+        large step.)
         """
         if self.contact is None:
             return 1.0
