@@ -272,3 +272,26 @@ def test_quasi_static_frames_by_newton_are_linear_in_a_small_load(tmp_path):
     ratio = dz / t
     assert np.all(dz < 0.0)
     assert np.ptp(ratio) <= 1e-3 * np.abs(ratio).max()
+
+
+def test_a_frame_past_a_limit_point_is_relaxed(tmp_path, monkeypatch):
+    from warpfinger.cases import plan_cases
+    from warpfinger.simulate import simulate
+    from warpfinger.solver_static import NewtonFailure
+
+    real = SolverStatic.solve
+
+    def fail_on_frames(self, state, control, tol=1e-6, *, previous=None, on_iteration=None):
+        if previous is None:  # the settle
+            return real(self, state, control, tol, on_iteration=on_iteration)
+        raise NewtonFailure("static solve: Newton failed (test)", step=0, time=0.0)
+
+    monkeypatch.setattr(SolverStatic, "solve", fail_on_frames)
+    scene = load_scene("pneunet", ["mesh.max_size_mm=8", "mesh.min_layers=1",
+                                   "contact.enabled=false"])
+    summary = simulate(scene, plan_cases(scene, levels=[2e3]), tmp_path, duration=0.02,
+                       quasi_static=True, stream=None)
+    entry = summary["cases"]["p02kPa"]
+    # Both frames after the first were relaxed by damped dynamics instead, and say so.
+    assert entry["complete"] and entry["frames_relaxed_past_limit"] == 2
+    assert entry["equilibrium"] == "newton"  # the settle
