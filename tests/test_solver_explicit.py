@@ -13,7 +13,6 @@ where a run is relaxed to equilibrium, or the time step where one is integrated.
 
 import functools
 import math
-import os
 
 import numpy as np
 import pytest
@@ -26,6 +25,7 @@ from warpfinger.mesher import build_mesh
 from warpfinger.model import DOF_ALL, build_model
 from warpfinger.scene import load_scene
 from warpfinger.solver_explicit import SimulationError, SolverExplicit
+from warpfinger.solver_static import SolverStatic
 
 wp.init()
 U32 = 2.0**-24  # float32 unit roundoff
@@ -457,20 +457,25 @@ def test_point_load_acts_at_the_material_point():
 # nu = 0 the 2-layer mesh gives 0.646), which the nodal volume scheme does not change
 # and the element option makes far worse (volumetric locking). Deflection is linear in g
 # to 3e-4 between g = 0.0005 and 0.05 on the 2.5 mm mesh, so float32 force noise (see
-# SolverExplicit.relax) does not bias it. WARPFINGER_LONG=1 runs the three finest meshes.
+# SolverExplicit.relax) does not bias it. The tests below solve by Newton (SolverStatic,
+# the same equations; 0.8392 at 1.25 mm, 0.8827 at 1.0 mm, p = 1.61, delta_0 = 0.983
+# delta_T), seconds per mesh.
 
 
 @functools.lru_cache(maxsize=None)
 def cantilever_deflection(h_mm, volumetric):
-    """Relaxed tip deflection [m] of the cantilever scene meshed at h_mm, and the scene."""
+    """Static tip deflection [m] of the cantilever scene meshed at h_mm, and the scene.
+
+    Solved by Newton (``SolverStatic``): the same discrete equations as ``relax`` (equal
+    to 2e-4 of the deflection, tests/test_solver_static.py) in seconds instead of minutes.
+    """
     layers = round(5.0 / h_mm)
     scene = load_scene("cantilever", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
                                       f'solver.volumetric="{volumetric}"'])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
-    solver = SolverExplicit(model, scene.solver)
     state = model.state()
-    result = solver.relax(state, model.control(), tol=1e-3)
+    result = SolverStatic(model, scene.solver).solve(state, model.control(), tol=1e-6)
     assert result.converged
     tip = np.abs(model.rest_positions_np[:, 0] - scene.geometry.length) < 1e-9
     return -np.mean(state.positions()[tip, 2] - model.rest_positions_np[tip, 2]), scene
@@ -522,8 +527,6 @@ def test_cantilever_element_option_locks():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("WARPFINGER_LONG"),
-                    reason="15 min on one core; set WARPFINGER_LONG=1")
 def test_cantilever_nodal_richardson_limit_matches_beam_theory():
     hs = (5.0 / 3.0, 1.25, 1.0)
     d = [cantilever_deflection(h, "nodal")[0] for h in hs]

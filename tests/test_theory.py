@@ -266,17 +266,12 @@ def test_predictions_agree_even_where_weights_are_not_identifiable():
 # --- Hook: real coarse simulated runs ---------------------------------------------------
 
 def _physics_device():
-    """A CUDA device for the simulated check, or None: on the CPU one quasi-static frame of
-    the coarse cantilever took minutes (2 shared cores), too long for the suite. Set
-    WARPFINGER_PHYSICS_ON_CPU=1 to run it there anyway."""
-    import os
-
+    """A CUDA device when there is one, else the CPU (the quasi-static frames are Newton
+    solves, seconds on the CPU; they took minutes of dynamic relaxation before)."""
     import warp as wp
 
     wp.init()
-    if wp.get_cuda_device_count() > 0:
-        return "cuda:0"
-    return "cpu" if os.environ.get("WARPFINGER_PHYSICS_ON_CPU") == "1" else None
+    return "cuda:0" if wp.get_cuda_device_count() > 0 else "cpu"
 
 
 @pytest.mark.slow
@@ -292,8 +287,6 @@ def test_theory_on_simulated_cantilever(tmp_path):
     import importlib
 
     device = _physics_device()
-    if device is None:
-        pytest.skip("no CUDA device (set WARPFINGER_PHYSICS_ON_CPU=1 to run on the CPU)")
     sim = importlib.import_module("warpfinger.simulate")
     from warpfinger.cases import CaseSpec
     from warpfinger.runs import load_run
