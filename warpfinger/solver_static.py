@@ -207,14 +207,7 @@ class SolverStatic:
         n = ref.node_count
         self.mass = model.node_mass_np.astype(np.float64)
         self.free = ~ref.fixed.ravel()
-        self._rows, self._cols = _block_indices(ref.tets)
-        if len(ref.faces):
-            self._face_rows, self._face_cols = _block_indices(ref.faces)
-        # B = dv/dx: row a, columns of the nodes b of every element e containing a.
-        a_idx = np.repeat(ref.tets, 4, axis=1)                 # (E, 16): a for (a, b)
-        b_idx = np.tile(ref.tets, (1, 4))                      # (E, 16): b
-        self._b_rows = np.repeat(a_idx, 3, axis=1).ravel()
-        self._b_cols = (3 * b_idx[:, :, None] + np.arange(3)).reshape(len(ref.tets), -1).ravel()
+        self._indices = None  # sparsity patterns, built at the first tangent (2.3 kB / tet)
         self._node_stiffness = ref.bulk / ref.node_rest_volume           # d^2 E / d v_a^2
         self._shape = (3 * n, 3 * n)
         self._pair_cache = None
@@ -287,6 +280,20 @@ class SolverStatic:
             K = K + (B.T @ sp.diags(self._node_stiffness) @ B)
         return K.tocsr()
 
+    def _patterns(self):
+        """COO indices of the element, face and B = dv/dx blocks (built once)."""
+        if self._indices is None:
+            ref = self.ref
+            rows, cols = _block_indices(ref.tets)
+            faces = _block_indices(ref.faces) if len(ref.faces) else (None, None)
+            # B: row a, the columns of the nodes b of every element e containing a.
+            a_idx = np.repeat(ref.tets, 4, axis=1)                 # (E, 16): a of (a, b)
+            b_idx = np.tile(ref.tets, (1, 4))                      # (E, 16): b
+            b_rows = np.repeat(a_idx, 3, axis=1).ravel()
+            b_cols = (3 * b_idx[:, :, None] + np.arange(3)).reshape(len(ref.tets), -1).ravel()
+            self._indices = (rows, cols, *faces, b_rows, b_cols)
+        return self._indices
+
     def tangent_parts(self, x: np.ndarray, pressure):
         """(K_local, B): K = K_local + B^T diag(K / V_a) B, B = dv/dx (None: element scheme).
 
@@ -294,6 +301,7 @@ class SolverStatic:
         second-ring coupling of the nodal volume stays factored, for the augmented solve.
         """
         ref = self.ref
+        rows, cols, face_rows, face_cols, b_rows, b_cols = self._patterns()
         xt = x[ref.tets]
         if ref.nodal:
             e1, e2, e3 = (xt[:, i] - xt[:, 0] for i in (1, 2, 3))
@@ -306,10 +314,10 @@ class SolverStatic:
             ke = _complex_jacobian(lambda xc: _element_force(ref, xc, p_vol), xt)
         else:
             ke = _complex_jacobian(lambda xc: _element_force(ref, xc, None), xt)
-        K = sp.coo_matrix((ke.ravel(), (self._rows, self._cols)), shape=self._shape).tocsr()
+        K = sp.coo_matrix((ke.ravel(), (rows, cols)), shape=self._shape).tocsr()
         if ref.nodal:
             vals = (0.25 * gv[:, None, :, :].repeat(4, axis=1)).ravel()   # (e, a, b, k)
-            B = sp.coo_matrix((vals, (self._b_rows, self._b_cols)),
+            B = sp.coo_matrix((vals, (b_rows, b_cols)),
                               shape=(ref.node_count, 3 * ref.node_count)).tocsr()
         else:
             B = None
@@ -318,7 +326,7 @@ class SolverStatic:
                                 (int(ref.face_cavity.max()) + 1,))[ref.face_cavity]
             if np.any(p != 0.0):
                 kf = _complex_jacobian(lambda xc: _face_force(xc, p), x[ref.faces])
-                K = K + sp.coo_matrix((kf.ravel(), (self._face_rows, self._face_cols)),
+                K = K + sp.coo_matrix((kf.ravel(), (face_rows, face_cols)),
                                       shape=self._shape).tocsr()
         if self.contact is not None:
             K = K + self._contact_tangent(x)
