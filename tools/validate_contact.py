@@ -18,7 +18,6 @@ import math
 from pathlib import Path
 import platform
 import sys
-from types import SimpleNamespace
 import time
 
 import numpy as np
@@ -30,6 +29,7 @@ from warpfinger.model import build_model
 from warpfinger.probes import make_probes
 from warpfinger.scene import load_scene
 from warpfinger.solver_explicit import SimulationError, SolverExplicit
+from newton_relax import NewtonAsRelax
 from validation_md import write_section
 
 RELAX_TOL = 1e-4
@@ -62,40 +62,10 @@ def unwrap(angle: float, previous: float) -> float:
     return previous + (angle - previous + 180.0) % 360.0 - 180.0
 
 
-class _Newton:
-    """``SolverStatic.solve`` with ``relax``'s signature and result fields."""
-
-    def __init__(self, model, scene, contact, explicit):
-        from warpfinger.solver_static import SolverStatic
-
-        self.static = SolverStatic(model, scene.solver, contact=contact)
-        self.explicit = explicit
-        self.previous = None
-
-    def relax(self, state, control, tol, max_steps=None):
-        """Solve from the previous call's loads (the load path; none for the settle)."""
-        from warpfinger.solver_static import NewtonFailure
-
-        try:
-            r = self.static.solve(state, control, tol=tol, previous=self.previous)
-            r.steps = r.iterations
-        except NewtonFailure as exc:  # a limit point: relax from the last equilibrium
-            print(f"  {exc}; relaxing from there", file=sys.stderr, flush=True)
-            x = self.explicit.relax(state, control, tol=tol)
-            r = SimpleNamespace(steps=f"newton+{x.steps:,} relax", converged=x.converged,
-                                residual=x.residual, motion=x.motion)
-        if self.previous is None:
-            self.previous = self.static.model.control()
-        self.previous.pressure.assign(control.pressure)
-        self.previous.point_force.assign(control.point_force)
-        r.motion = getattr(r, "motion", 0.0)
-        return r
-
-
 def sweep(h_mm: float, layers: int, levels_kpa, log=None, equilibrium="newton") -> dict:
     """Quasi-static continuation in pressure, contact on; one row per level."""
     scene, mesh, model, contact, explicit = finger(h_mm, layers)
-    solver = _Newton(model, scene, contact, explicit) if equilibrium == "newton" else explicit
+    solver = NewtonAsRelax(model, scene, explicit, contact) if equilibrium == "newton" else explicit
     probes = make_probes(scene, mesh)
     pairs = gap_pairs(scene.geometry, mesh.points)
     plain = SolverExplicit(model, scene.solver)

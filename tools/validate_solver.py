@@ -16,7 +16,6 @@ import argparse
 import math
 import platform
 import sys
-from types import SimpleNamespace
 import time
 
 import numpy as np
@@ -27,9 +26,18 @@ from warpfinger.model import build_model
 from warpfinger.probes import make_probes
 from warpfinger.scene import load_scene
 from warpfinger.solver_explicit import SolverExplicit
+from newton_relax import NewtonAsRelax
 from validation_md import write_section
 
 RELAX_TOL = 1e-3
+NEWTON_TOL = 1e-6
+"""Newton's residual tolerance: cheap near its quadratic convergence, and 1e-3 is not
+tight enough for the finger's soft bending (measured on the 8 mm finger at 2 kPa: tip
+1.05 % short at 1e-3, 1e-6 of it at 1e-4)."""
+
+
+def _tol(equilibrium: str) -> float:
+    return NEWTON_TOL if equilibrium == "newton" else RELAX_TOL
 
 
 def cantilever(h_mm: float, volumetric: str, equilibrium: str = "newton") -> dict:
@@ -39,11 +47,12 @@ def cantilever(h_mm: float, volumetric: str, equilibrium: str = "newton") -> dic
                                       f'solver.volumetric="{volumetric}"'])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
-    solver = (_Newton(model, scene) if equilibrium == "newton"
-              else SolverExplicit(model, scene.solver))
+    solver = SolverExplicit(model, scene.solver)
+    if equilibrium == "newton":
+        solver = NewtonAsRelax(model, scene, solver)
     state = model.state()
     start = time.perf_counter()
-    result = solver.relax(state, model.control(), tol=RELAX_TOL)
+    result = solver.relax(state, model.control(), tol=_tol(equilibrium))
     wall = time.perf_counter() - start
     tip = np.abs(mesh.points[:, 0] - scene.geometry.length) < 1e-9
     delta = -np.mean(state.positions()[tip, 2] - mesh.points[tip, 2])
@@ -60,42 +69,15 @@ def cantilever(h_mm: float, volumetric: str, equilibrium: str = "newton") -> dic
             "wall_s": wall}
 
 
-class _Newton:
-    """``SolverStatic.solve`` with ``relax``'s signature and result fields."""
-
-    def __init__(self, model, scene):
-        from warpfinger.solver_static import SolverStatic
-
-        self.static = SolverStatic(model, scene.solver)
-        self.explicit = SolverExplicit(model, scene.solver)
-        self.previous = None
-
-    def relax(self, state, control, tol):
-        """Solve from the previous call's loads (the load path; none for the settle)."""
-        from warpfinger.solver_static import NewtonFailure
-
-        try:
-            r = self.static.solve(state, control, tol=tol, previous=self.previous)
-            r.steps = r.iterations
-        except NewtonFailure as exc:  # a limit point: relax from the last equilibrium
-            print(f"  {exc}; relaxing from there", file=sys.stderr, flush=True)
-            x = self.explicit.relax(state, control, tol=tol)
-            r = SimpleNamespace(steps=f"newton+{x.steps:,} relax", converged=x.converged,
-                                residual=x.residual, motion=x.motion)
-        if self.previous is None:
-            self.previous = self.static.model.control()
-        self.previous.pressure.assign(control.pressure)
-        return r
-
-
 def finger_sweep(h_mm: float, layers: int, pressures_kpa, equilibrium="newton") -> dict:
     """Quasi-static tip displacement and gap openings of the finger, contact off."""
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
                                    "contact.enabled=false"])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
-    solver = (_Newton(model, scene) if equilibrium == "newton"
-              else SolverExplicit(model, scene.solver))
+    solver = SolverExplicit(model, scene.solver)
+    if equilibrium == "newton":
+        solver = NewtonAsRelax(model, scene, solver)
     probes = make_probes(scene, mesh)
     pairs = gap_pairs(scene.geometry, mesh.points)
     state, control = model.state(), model.control()
@@ -103,7 +85,7 @@ def finger_sweep(h_mm: float, layers: int, pressures_kpa, equilibrium="newton") 
     start = time.perf_counter()
     for p in [0.0, *pressures_kpa]:
         control.set_pressure(p * 1e3)
-        result = solver.relax(state, control, tol=RELAX_TOL)
+        result = solver.relax(state, control, tol=_tol(equilibrium))
         x = state.positions()
         tip, _, _ = probes.read(x)
         settled_tip = tip if settled_tip is None else settled_tip
@@ -148,7 +130,7 @@ def main(argv=None) -> int:
         rows = [cantilever(h, "nodal", args.equilibrium) for h in args.cantilever_mm]
         rows += [cantilever(h, "element", args.equilibrium) for h in args.element_mm]
         lines = [f"Command: `{command}` ({machine}). Cantilever scene, g = 0.005 m/s^2, "
-                 f"nu = 0.49, static ({args.equilibrium}) to residual {RELAX_TOL:g}. "
+                 f"nu = 0.49, static ({args.equilibrium}) to residual {_tol(args.equilibrium):g}. "
                  "delta_T is Timoshenko (Euler-Bernoulli q L^4 / (8 E I) plus "
                  "q L^2 / (2 kappa G A)).", "",
                  "| h [mm] | layers | tets | volumetric | delta [mm] | delta_EB [mm] | "
@@ -173,7 +155,7 @@ def main(argv=None) -> int:
         sweeps = [finger_sweep(h, args.finger_layers, args.pressures_kpa, args.equilibrium)
                   for h in args.finger_mm]
         lines = [f"Command: `{command}` ({machine}). Default finger, contact off, quasi-static "
-                 f"({args.equilibrium}, residual tol {RELAX_TOL}), {args.finger_layers} "
+                 f"({args.equilibrium}, residual tol {_tol(args.equilibrium):g}), {args.finger_layers} "
                  "elements through the walls; "
                  "tip displacement from the settled state; min gap = smallest opening of "
                  "the six gaps (2.5 mm at rest).", "",
