@@ -155,8 +155,8 @@ def main(argv=None) -> int:
         sweeps = [finger_sweep(h, args.finger_layers, args.pressures_kpa, args.equilibrium)
                   for h in args.finger_mm]
         lines = [f"Command: `{command}` ({machine}). Default finger, contact off, quasi-static "
-                 f"({args.equilibrium}, residual tol {_tol(args.equilibrium):g}), {args.finger_layers} "
-                 "elements through the walls; "
+                 f"({args.equilibrium}, residual tol {_tol(args.equilibrium):g}), "
+                 f"{args.finger_layers} elements through the walls; "
                  "tip displacement from the settled state; min gap = smallest opening of "
                  "the six gaps (2.5 mm at rest).", "",
                  "| p [kPa] | " + " | ".join(f"tip dz, h {s['h_mm']:g} mm [mm] | min gap [mm]"
