@@ -38,6 +38,12 @@ Volumetric term, two options (``volumetric`` = 1 nodal, 0 element):
 Since dv_e/dx_i = V0 cof(F) Dm^-T e_i, both options share one code path: the
 volumetric force is -p_vol dv_e/dx with p_vol = U'(J_e) or pbar_e.
 
+Deviatoric term, two options (``deviatoric``): ``element``, W_dev(F_e) per tet as above,
+or ``edge``, W_dev of the edge-smoothed F_k (``warpfinger.smoothing``), in three passes:
+``tet_gradient_scatter_kernel`` (F_e into the six edge sums, fused with pass A),
+``edge_stress_kernel`` (P_k per edge) and ``tet_force_smoothed_kernel`` (each tet's forces
+with the mean of its edges' P_k in place of P(F_e)).
+
 Precision: float32. Positions are compensated sums x + x_lo (see ``integrate_kernel``);
 the force and volume kernels form each edge as (x_b - x_a) + (lo_b - lo_a), so an edge is
 accurate to float32 rounding of its own length, not of the coordinates (ulp(0.1 m) is
@@ -285,6 +291,104 @@ def tet_force_metric_kernel(
     f1 = s * c1 - c * (g[0] * e1 + g[3] * e2 + g[4] * e3)
     f2 = s * c2 - c * (g[3] * e1 + g[1] * e2 + g[5] * e3)
     f3 = s * c3 - c * (g[4] * e1 + g[5] * e2 + g[2] * e3)
+    wp.atomic_add(f, i, -(f1 + f2 + f3))
+    wp.atomic_add(f, j, f1)
+    wp.atomic_add(f, k, f2)
+    wp.atomic_add(f, l, f3)
+
+
+# --- Edge-smoothed deviatoric strain (``deviatoric = "edge"``, warpfinger.smoothing) -------
+
+
+@wp.kernel
+def tet_gradient_scatter_kernel(
+    x: wp.array(dtype=wp.vec3),
+    x_lo: wp.array(dtype=wp.vec3),
+    tets: wp.array2d(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat33),
+    tet_edges: wp.array2d(dtype=wp.int32),
+    edge_weight: wp.array2d(dtype=float),
+    volumetric: int,
+    edge_F: wp.array(dtype=wp.mat33),
+    node_volume: wp.array(dtype=float),
+):
+    """Pass A of the edge scheme: edge_F[k] += w_ke F_e for the six edges k of tet e.
+
+    F_e = Ds Dm^-1; ``edge_F`` (zeroed before) ends as the smoothed F_k of each edge
+    domain. With ``volumetric = 1`` also node_volume[a] += v_e / 4, as
+    ``tet_volume_scatter_kernel`` does.
+    """
+    e = wp.tid()
+    i = tets[e, 0]
+    Ds = wp.matrix_from_cols(edge(x, x_lo, i, tets[e, 1]), edge(x, x_lo, i, tets[e, 2]),
+                             edge(x, x_lo, i, tets[e, 3]))
+    F = Ds * dm_inv[e]
+    for c in range(6):
+        wp.atomic_add(edge_F, tet_edges[e, c], edge_weight[e, c] * F)
+    if volumetric == 1:
+        quarter = tet_volume6(Ds) * (1.0 / 24.0)
+        for c in range(4):
+            wp.atomic_add(node_volume, tets[e, c], quarter)
+
+
+@wp.kernel
+def edge_stress_kernel(
+    edge_F: wp.array(dtype=wp.mat33),
+    c10: float,
+    c20: float,
+    c30: float,
+    edge_P: wp.array(dtype=wp.mat33),
+):
+    """Pass B of the edge scheme: edge_P[k] = P_dev(F_k) / 6 [Pa] (the 1/6 of the mean)."""
+    k = wp.tid()
+    edge_P[k] = (1.0 / 6.0) * yeoh_dev_pk1(edge_F[k], c10, c20, c30)
+
+
+@wp.kernel
+def tet_force_smoothed_kernel(
+    x: wp.array(dtype=wp.vec3),
+    x_lo: wp.array(dtype=wp.vec3),
+    tets: wp.array2d(dtype=wp.int32),
+    dm_inv: wp.array(dtype=wp.mat33),
+    rest_volume: wp.array(dtype=float),
+    tet_edges: wp.array2d(dtype=wp.int32),
+    edge_P: wp.array(dtype=wp.mat33),
+    node_volume: wp.array(dtype=float),
+    node_inv_rest_volume: wp.array(dtype=float),
+    bulk: float,
+    volumetric: int,
+    f: wp.array(dtype=wp.vec3),
+):
+    """Pass C of the edge scheme: the forces of tet e with P = mean of its edges' P_k [N].
+
+    H = -V0 Pbar Dm^-T, Pbar = sum of the six ``edge_P`` (each already P_k / 6); the
+    volumetric part as in ``tet_force_metric_kernel``.
+    """
+    e = wp.tid()
+    i = tets[e, 0]
+    j = tets[e, 1]
+    k = tets[e, 2]
+    l = tets[e, 3]
+    e1 = edge(x, x_lo, i, j)
+    e2 = edge(x, x_lo, i, k)
+    e3 = edge(x, x_lo, i, l)
+    Pbar = wp.mat33(0.0)
+    for c in range(6):
+        Pbar = Pbar + edge_P[tet_edges[e, c]]
+    Dinv = dm_inv[e]
+    H = (-rest_volume[e]) * Pbar * wp.transpose(Dinv)
+    p_vol = float(0.0)
+    if volumetric == 1:
+        p_vol = (0.25 * bulk) * ((node_volume[i] * node_inv_rest_volume[i] - 1.0)
+                                 + (node_volume[j] * node_inv_rest_volume[j] - 1.0)
+                                 + (node_volume[k] * node_inv_rest_volume[k] - 1.0)
+                                 + (node_volume[l] * node_inv_rest_volume[l] - 1.0))
+    else:
+        p_vol = vol_pressure(wp.determinant(wp.matrix_from_cols(e1, e2, e3) * Dinv), bulk)
+    s = p_vol * (-1.0 / 6.0)
+    f1 = wp.vec3(H[0, 0], H[1, 0], H[2, 0]) + s * wp.cross(e2, e3)
+    f2 = wp.vec3(H[0, 1], H[1, 1], H[2, 1]) + s * wp.cross(e3, e1)
+    f3 = wp.vec3(H[0, 2], H[1, 2], H[2, 2]) + s * wp.cross(e1, e2)
     wp.atomic_add(f, i, -(f1 + f2 + f3))
     wp.atomic_add(f, j, f1)
     wp.atomic_add(f, k, f2)
@@ -595,6 +699,20 @@ def tet_energy_kernel(
     if volumetric == 0:
         w = w + vol_energy(wp.determinant(F), bulk)
     energy[e] = rest_volume[e] * w
+
+
+@wp.kernel
+def edge_energy_kernel(
+    edge_F: wp.array(dtype=wp.mat33),
+    edge_volume: wp.array(dtype=float),
+    c10: float,
+    c20: float,
+    c30: float,
+    energy: wp.array(dtype=float),
+):
+    """energy[k] = V_k W_dev(F_k) [J], the edge scheme's deviatoric energy (after pass A)."""
+    k = wp.tid()
+    energy[k] = edge_volume[k] * yeoh_dev_energy(edge_F[k], c10, c20, c30)
 
 
 @wp.kernel

@@ -74,18 +74,20 @@ def force_tolerance(model, ref, x, pressure):
     return U32 * (k * s + k_face * face + count * (s + face))
 
 
+@pytest.mark.parametrize("deviatoric", ["edge", "element"])
 @pytest.mark.parametrize("volumetric", ["nodal", "element"])
-def test_numpy_step_and_warp_kernels_give_the_same_forces(finger, volumetric):
+def test_numpy_step_and_warp_kernels_give_the_same_forces(finger, volumetric, deviatoric):
     # Same discrete forces (kernels/fem.py docstrings): f = -dE/dx + pressure, evaluated in
     # float64 by whole-array NumPy and in float32 by the Warp kernels, old and new.
     _, _, model = finger
-    solver = SolverExplicit(model, type("Config", (), {"volumetric": volumetric})())
+    config = type("Config", (), {"volumetric": volumetric, "deviatoric": deviatoric})()
+    solver = SolverExplicit(model, config)
     pressure = 20.0e3
     state = deformed_state(model)
     control = model.control()
     control.set_pressure(pressure)
     f_warp = solver.compute_forces(state, control).numpy().astype(np.float64)
-    ref = rn.ReferenceModel.from_model(model, volumetric)
+    ref = rn.ReferenceModel.from_model(model, volumetric, deviatoric)
     x = state.positions()
     f_ref = rn.forces(ref, x, pressure)
     tol = force_tolerance(model, ref, x, pressure)
@@ -93,7 +95,8 @@ def test_numpy_step_and_warp_kernels_give_the_same_forces(finger, volumetric):
     assert np.all(err <= tol), (err / tol).max()
     assert np.abs(f_ref).max() > 1e3 * tol.max()   # the forces are far above the bound
 
-    # The element pass of before (F and yeoh_dev_pk1) against the edge-only pass of now.
+    # The element pass of before (F and yeoh_dev_pk1, element deviatoric) against the
+    # NumPy element scheme.
     f_old = wp.zeros(model.node_count, dtype=wp.vec3)
     if volumetric == "nodal":
         state.node_volume.zero_()
@@ -105,7 +108,7 @@ def test_numpy_step_and_warp_kernels_give_the_same_forces(finger, volumetric):
                       model.tet_dm_inv, model.tet_rest_volume, state.node_volume,
                       model.node_rest_volume, model.c10, model.c20, model.c30, model.bulk,
                       _VOLUMETRIC[volumetric]], outputs=[f_old])
-    f_elastic = rn.elastic_forces(ref, x)
+    f_elastic = rn.elastic_forces(rn.ReferenceModel.from_model(model, volumetric, "element"), x)
     err_old = np.linalg.norm(f_old.numpy().astype(np.float64) - f_elastic, axis=1)
     assert np.all(err_old <= tol)
 

@@ -24,6 +24,7 @@ from warpfinger.material import uniaxial_nominal_stress_compressible
 from warpfinger.mesher import build_mesh
 from warpfinger.model import DOF_ALL, build_model
 from warpfinger.scene import load_scene
+from warpfinger.smoothing import edge_domains
 from warpfinger.solver_explicit import SimulationError, SolverExplicit
 from warpfinger.solver_static import SolverStatic
 
@@ -51,11 +52,12 @@ def yeoh_energy_f64(F, c10, c20, c30, K):
     return c10 * a + c20 * a**2 + c30 * a**3 + 0.5 * K * (J - 1.0) ** 2
 
 
-def elastic_energy_f64(model, x, volumetric):
+def elastic_energy_f64(model, x, volumetric, deviatoric="element"):
     """The discrete elastic energy [J] of ``compute_forces``, in float64 from positions x.
 
-    sum_e V_e W_dev(F_e) + (nodal: sum_a V_a U(v_a / V_a); element: sum_e V_e U(J_e)),
-    independent of the float32 kernels (whose I1b - 3 loses digits at small strain).
+    sum_e V_e W_dev(F_e) (edge: sum_k V_k W_dev(F_k), F_k = sum_e w_ke F_e) + (nodal:
+    sum_a V_a U(v_a / V_a); element: sum_e V_e U(J_e)), independent of the float32 kernels
+    (whose I1b - 3 loses digits at small strain).
     """
     tets = model.mesh.tets
     X = model.rest_positions_np
@@ -63,9 +65,13 @@ def elastic_energy_f64(model, x, volumetric):
     Ds = (x[tets[:, 1:]] - x[tets[:, :1]]).transpose(0, 2, 1)
     F = Ds @ np.linalg.inv(Dm)
     J = np.linalg.det(F)
-    a = J ** (-2.0 / 3.0) * np.sum(F * F, axis=(1, 2)) - 3.0
     V = model.tet_rest_volume_np
-    energy = np.sum(V * (model.c10 * a + model.c20 * a**2 + model.c30 * a**3))
+    Fd, Vd = F, V
+    if deviatoric == "edge":
+        dom = edge_domains(tets, V)
+        Fd, Vd = dom.average(F), dom.volume
+    a = np.linalg.det(Fd) ** (-2.0 / 3.0) * np.sum(Fd * Fd, axis=(1, 2)) - 3.0
+    energy = np.sum(Vd * (model.c10 * a + model.c20 * a**2 + model.c30 * a**3))
     if volumetric == "element":
         return energy + np.sum(V * 0.5 * model.bulk * (J - 1.0) ** 2)
     v_node = np.bincount(tets.ravel(), weights=np.repeat(J * V / 4, 4), minlength=len(X))
@@ -93,9 +99,11 @@ def lowest_and_highest_omega(model, solver, iterations=300):
 # --- Energy and forces -------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("deviatoric", ["edge", "element"])
 @pytest.mark.parametrize("volumetric", ["nodal", "element"])
-def test_forces_are_minus_the_energy_gradient(volumetric):
-    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2, f'solver.volumetric="{volumetric}"')
+def test_forces_are_minus_the_energy_gradient(volumetric, deviatoric):
+    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2, f'solver.volumetric="{volumetric}"',
+                                     f'solver.deviatoric="{deviatoric}"')
     rng = np.random.default_rng(4)
     # Random 0.1 mm jiggle on 1.25 mm cells: J from 0.3 to 1.5, no element inverted.
     x = model.rest_positions_np + 0.1e-3 * rng.standard_normal(model.rest_positions_np.shape)
@@ -109,11 +117,25 @@ def test_forces_are_minus_the_energy_gradient(volumetric):
     e_node = wp.zeros(N, dtype=float, requires_grad=True)
     volume = wp.zeros(N, dtype=float, requires_grad=True)
     nodal = int(volumetric == "nodal")
+    edge = deviatoric == "edge"
+    if edge:
+        D = solver.domains.edge_count
+        edge_F = wp.zeros(D, dtype=wp.mat33, requires_grad=True)
+        e_edge = wp.zeros(D, dtype=float, requires_grad=True)
+    c = (0.0, 0.0, 0.0) if edge else (model.c10, model.c20, model.c30)
     with wp.Tape() as tape:
         wp.launch(fem.tet_energy_kernel, dim=T,
                   inputs=[state.particle_q, state.particle_q_lo, model.tet_indices,
-                          model.tet_dm_inv, model.tet_rest_volume, model.c10, model.c20,
-                          model.c30, model.bulk, nodal], outputs=[e_tet])
+                          model.tet_dm_inv, model.tet_rest_volume, *c, model.bulk, nodal],
+                  outputs=[e_tet])
+        if edge:
+            wp.launch(fem.tet_gradient_scatter_kernel, dim=T,
+                      inputs=[state.particle_q, state.particle_q_lo, model.tet_indices,
+                              model.tet_dm_inv, solver._tet_edges, solver._edge_weight, 0],
+                      outputs=[edge_F, volume])
+            wp.launch(fem.edge_energy_kernel, dim=D,
+                      inputs=[edge_F, solver._edge_volume, model.c10, model.c20, model.c30],
+                      outputs=[e_edge])
         if nodal:
             wp.launch(fem.tet_volume_scatter_kernel, dim=T,
                       inputs=[state.particle_q, state.particle_q_lo, model.tet_indices],
@@ -123,6 +145,8 @@ def test_forces_are_minus_the_energy_gradient(volumetric):
     grads = {e_tet: wp.ones(T, dtype=float)}
     if nodal:
         grads[e_node] = wp.ones(N, dtype=float)
+    if edge:
+        grads[e_edge] = wp.ones(D, dtype=float)
     tape.backward(grads=grads)
     grad = state.particle_q.grad.numpy().astype(np.float64)
     # Reference: f = -dE/dx, E = sum_e V_e W_dev(F_e) + (nodal: sum_a V_a U(J_a);
@@ -137,8 +161,8 @@ def test_forces_are_minus_the_energy_gradient(volumetric):
     for a, i in zip(rng.integers(0, N, 12), rng.integers(0, 3, 12)):
         step = np.zeros_like(x)
         step[a, i] = 1e-8
-        dE = (elastic_energy_f64(model, x + step, volumetric)
-              - elastic_energy_f64(model, x - step, volumetric)) / 2e-8
+        dE = (elastic_energy_f64(model, x + step, volumetric, deviatoric)
+              - elastic_energy_f64(model, x - step, volumetric, deviatoric)) / 2e-8
         assert -dE == pytest.approx(f[a, i], abs=100 * 24 * U32 * np.max(np.abs(f)))
 
 
@@ -298,7 +322,7 @@ def test_undamped_energy_error_is_bounded_and_shrinks_with_dt():
                 x = a.positions()
                 v_mid = 0.5 * (v_prev + b.velocities())
                 t = 0.5 * np.sum(model.node_mass_np[:, None] * v_mid**2)
-                total.append(elastic_energy_f64(model, x, "nodal")
+                total.append(elastic_energy_f64(model, x, "nodal", solver.deviatoric)
                              - np.sum(model.node_mass_np * (x @ g)) + t)
                 kinetic.append(t)
             v_prev = b.velocities()
@@ -463,7 +487,7 @@ def test_point_load_acts_at_the_material_point():
 
 
 @functools.lru_cache(maxsize=None)
-def cantilever_deflection(h_mm, volumetric):
+def cantilever_deflection(h_mm, volumetric, deviatoric="element"):
     """Static tip deflection [m] of the cantilever scene meshed at h_mm, and the scene.
 
     Solved by Newton (``SolverStatic``): the same discrete equations as ``relax`` (equal
@@ -471,7 +495,8 @@ def cantilever_deflection(h_mm, volumetric):
     """
     layers = round(5.0 / h_mm)
     scene = load_scene("cantilever", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
-                                      f'solver.volumetric="{volumetric}"'])
+                                      f'solver.volumetric="{volumetric}"',
+                                      f'solver.deviatoric="{deviatoric}"'])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
     state = model.state()
@@ -538,3 +563,28 @@ def test_cantilever_nodal_richardson_limit_matches_beam_theory():
     # Measured p = 1.62, delta_0 = 0.982 delta_T (see the table above).
     assert 1.2 < p < 2.2
     assert delta_0 == pytest.approx(delta_t, rel=0.03)
+
+
+@pytest.mark.slow
+def test_cantilever_edge_smoothed_meets_beam_theory_at_the_default_mesh():
+    # The default scheme (edge-smoothed deviatoric strain, nodal volume) at three meshes.
+    # Measured delta / delta_T: 0.9487, 0.9710, 0.9804 at h = 2.5, 1.667, 1.25 mm (and
+    # 0.9790 at 0.833 mm, VALIDATION.md), against 0.598, 0.754, 0.839 for plain tets.
+    hs = (2.5, 5.0 / 3.0, 1.25)
+    runs = [cantilever_deflection(h, "nodal", "edge") for h in hs]
+    delta_t = beam_theory(runs[0][1])[1]
+    errors = [1 - d / delta_t for d, _ in runs]
+    # Reference: delta_T (Timoshenko). Converges from below, monotonically, and at the
+    # scene's default mesh (1.25 mm, 4 layers) lies within the issue's 3 %; the converged
+    # 3D beam itself is 1.7 % stiffer than Timoshenko (the plain-tet Richardson limit
+    # 0.983 delta_T, test above), so 3 % leaves 1.3 % for the discretisation.
+    assert errors[0] > errors[1] > errors[2] > 0
+    assert errors[2] <= 0.03
+    # Strictly better than the plain element on every mesh (softer, test_smoothing.py),
+    # and better at 4 layers than the plain element at 6 (0.9185 at 0.833 mm).
+    for h, (d, _) in zip(hs, runs):
+        assert d > cantilever_deflection(h, "nodal", "element")[0]
+    assert runs[2][0] / delta_t > 0.9185
+    # With the element volume term the edge scheme locks as the plain element does.
+    locked, _ = cantilever_deflection(2.5, "element", "edge")
+    assert locked < 0.25 * runs[0][0]

@@ -23,10 +23,11 @@ from warpfinger.solver_static import SolverStatic
 wp.init()
 
 
-def coarse_finger(volumetric="nodal", contact=False):
+def coarse_finger(volumetric="nodal", contact=False, deviatoric="auto"):
     scene = load_scene("pneunet", ["mesh.max_size_mm=8", "mesh.min_layers=1",
                                    f"contact.enabled={str(contact).lower()}",
-                                   f'solver.volumetric="{volumetric}"'])
+                                   f'solver.volumetric="{volumetric}"',
+                                   f'solver.deviatoric="{deviatoric}"'])
     mesh = build_mesh(scene)
     return scene, mesh, build_model(scene, mesh)
 
@@ -36,10 +37,11 @@ def perturbed(mesh, scale=1e-4, seed=0):
     return mesh.points + scale * rng.standard_normal(mesh.points.shape)
 
 
+@pytest.mark.parametrize("deviatoric", ["edge", "element"])
 @pytest.mark.parametrize("volumetric", ["nodal", "element"])
 @pytest.mark.parametrize("pressure", [0.0, 3.0e3])
-def test_tangent_is_the_derivative_of_the_residual(volumetric, pressure):
-    scene, mesh, model = coarse_finger(volumetric)
+def test_tangent_is_the_derivative_of_the_residual(volumetric, pressure, deviatoric):
+    scene, mesh, model = coarse_finger(volumetric, deviatoric=deviatoric)
     solver = SolverStatic(model, scene.solver)
     solver.ref.fixed[:] = False  # every component, the clamp's too
     x = perturbed(mesh)
@@ -57,9 +59,10 @@ def test_tangent_is_the_derivative_of_the_residual(volumetric, pressure):
         <= 1e-12 * np.abs(kv).max() or pressure != 0.0  # symmetric without pressure
 
 
+@pytest.mark.parametrize("deviatoric", ["edge", "element"])
 @pytest.mark.parametrize("volumetric", ["nodal", "element"])
-def test_residual_is_minus_the_energy_gradient(volumetric):
-    scene, mesh, model = coarse_finger(volumetric)
+def test_residual_is_minus_the_energy_gradient(volumetric, deviatoric):
+    scene, mesh, model = coarse_finger(volumetric, deviatoric=deviatoric)
     solver = SolverStatic(model, scene.solver)
     pressure, f_const = solver._loads(model.control())
     x = perturbed(mesh)
@@ -126,12 +129,15 @@ def test_newton_equals_relax_on_the_coarse_finger():
     explicit, static = SolverExplicit(model, scene.solver), SolverStatic(model, scene.solver)
     a, b = model.state(), model.state()
     control = model.control()
-    tips = []
+    tips, previous = [], None
     for p in (0.0, 4.0e3):
         control.set_pressure(p)
         assert explicit.relax(a, control, tol=1e-4).converged
-        result = static.solve(b, control, tol=1e-8)
+        # From the settled state along the physical load path, as the quasi-static
+        # frames do (the homotopy alone stalls here with the edge scheme).
+        result = static.solve(b, control, tol=1e-8, previous=previous)
         assert result.converged
+        previous = model.control()
         tips.append((probes.read(a.positions())[0], probes.read(b.positions())[0]))
     (a0, b0), (a1, b1) = tips
     ua, ub = a1 - a0, b1 - b0

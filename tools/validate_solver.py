@@ -1,8 +1,9 @@
 """Validation of the explicit solver at full resolution, written to VALIDATION.md.
 
 Measures (1) the cantilever's tip deflection under its own weight against
-Euler-Bernoulli / Timoshenko at several element sizes, nodal and element volumetric
-options, with the observed convergence order; (2) the finger's quasi-static tip
+Euler-Bernoulli / Timoshenko at several element sizes, for the edge-smoothed and the
+element deviatoric strain, nodal and element volumetric options, with the observed
+convergence order; (2) the finger's quasi-static tip
 displacement against pressure, from 0 to the pressure at which facing gap walls first
 touch, at two resolutions, contact off.
 
@@ -40,11 +41,13 @@ def _tol(equilibrium: str) -> float:
     return NEWTON_TOL if equilibrium == "newton" else RELAX_TOL
 
 
-def cantilever(h_mm: float, volumetric: str, equilibrium: str = "newton") -> dict:
+def cantilever(h_mm: float, volumetric: str, equilibrium: str = "newton",
+               deviatoric: str = "edge") -> dict:
     """Static tip deflection of the cantilever scene at grid spacing h_mm."""
     layers = max(1, round(5.0 / h_mm))
     scene = load_scene("cantilever", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
-                                      f'solver.volumetric="{volumetric}"'])
+                                      f'solver.volumetric="{volumetric}"',
+                                      f'solver.deviatoric="{deviatoric}"'])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
     solver = SolverExplicit(model, scene.solver)
@@ -64,15 +67,17 @@ def cantilever(h_mm: float, volumetric: str, equilibrium: str = "newton") -> dic
     eb = q * L**4 / (8.0 * E * W * H**3 / 12.0)
     timo = eb + q * L**2 / (2.0 * (5.0 / 6.0) * m.mu * W * H)
     return {"h_mm": h_mm, "layers": layers, "tets": mesh.tet_count, "volumetric": volumetric,
+            "deviatoric": deviatoric,
             "delta_mm": delta * 1e3, "eb_mm": eb * 1e3, "timoshenko_mm": timo * 1e3,
             "ratio": delta / timo, "steps": result.steps, "converged": result.converged,
             "wall_s": wall}
 
 
-def finger_sweep(h_mm: float, layers: int, pressures_kpa, equilibrium="newton") -> dict:
+def finger_sweep(h_mm: float, layers: int, pressures_kpa, equilibrium="newton",
+                 deviatoric="auto") -> dict:
     """Quasi-static tip displacement and gap openings of the finger, contact off."""
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
-                                   "contact.enabled=false"])
+                                   "contact.enabled=false", f'solver.deviatoric="{deviatoric}"'])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
     solver = SolverExplicit(model, scene.solver)
@@ -120,6 +125,10 @@ def main(argv=None) -> int:
     ap.add_argument("--finger-layers", type=int, default=2)
     ap.add_argument("--equilibrium", choices=("newton", "relax"), default="newton",
                     help="static solver of the finger levels (default newton)")
+    ap.add_argument("--deviatoric", choices=("auto", "edge", "element"), default="auto",
+                    help="deviatoric strain of the finger sweep (default: the scene's)")
+    ap.add_argument("--linear-tets", action="store_true",
+                    help="also run the cantilever meshes with the element deviatoric strain")
     ap.add_argument("--pressures-kpa", type=float, nargs="*",
                     default=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0])
     args = ap.parse_args(argv)
@@ -128,33 +137,43 @@ def main(argv=None) -> int:
 
     if args.cantilever_mm or args.element_mm:
         rows = [cantilever(h, "nodal", args.equilibrium) for h in args.cantilever_mm]
+        if args.linear_tets:
+            rows += [cantilever(h, "nodal", args.equilibrium, "element")
+                     for h in args.cantilever_mm]
         rows += [cantilever(h, "element", args.equilibrium) for h in args.element_mm]
         lines = [f"Command: `{command}` ({machine}). Cantilever scene, g = 0.005 m/s^2, "
                  f"nu = 0.49, static ({args.equilibrium}) to residual {_tol(args.equilibrium):g}. "
                  "delta_T is Timoshenko (Euler-Bernoulli q L^4 / (8 E I) plus "
                  "q L^2 / (2 kappa G A)).", "",
-                 "| h [mm] | layers | tets | volumetric | delta [mm] | delta_EB [mm] | "
-                 "delta / delta_T | steps | wall [s] |", "|---|---|---|---|---|---|---|---|---|"]
+                 "| h [mm] | layers | tets | deviatoric | volumetric | delta [mm] | "
+                 "delta_EB [mm] | delta / delta_T | steps | wall [s] |",
+                 "|---|---|---|---|---|---|---|---|---|---|"]
         for r in rows:
-            lines.append(f"| {r['h_mm']:.3g} | {r['layers']} | {r['tets']:,} | {r['volumetric']} "
+            lines.append(f"| {r['h_mm']:.3g} | {r['layers']} | {r['tets']:,} | {r['deviatoric']} "
+                         f"| {r['volumetric']} "
                          f"| {r['delta_mm']:.5f} | {r['eb_mm']:.5f} | {r['ratio']:.4f} | "
                          f"{r['steps']}{'' if r['converged'] else ' (not converged)'} | "
                          f"{r['wall_s']:.0f} |")
-        nodal = [r for r in rows if r["volumetric"] == "nodal"]
-        orders = []
-        for a, b in zip(nodal[:-1], nodal[1:]):
-            ea, eb = 1 - a["ratio"], 1 - b["ratio"]
-            if ea > 0 and eb > 0:
-                orders.append(f"{math.log(ea / eb) / math.log(a['h_mm'] / b['h_mm']):.2f} "
-                              f"({a['h_mm']:.3g} -> {b['h_mm']:.3g} mm)")
-        lines += ["", "Observed order of the nodal error 1 - delta / delta_T: "
-                  + ", ".join(orders) + "."]
+        lines.append("")
+        for dev in ("edge", "element"):
+            nodal = [r for r in rows if r["volumetric"] == "nodal" and r["deviatoric"] == dev]
+            orders = []
+            for a, b in zip(nodal[:-1], nodal[1:]):
+                ea, eb = 1 - a["ratio"], 1 - b["ratio"]
+                if ea > 0 and eb > 0:
+                    orders.append(f"{math.log(ea / eb) / math.log(a['h_mm'] / b['h_mm']):.2f} "
+                                  f"({a['h_mm']:.3g} -> {b['h_mm']:.3g} mm)")
+            if orders:
+                lines.append(f"- Observed order of the error 1 - delta / delta_T, {dev} "
+                             "deviatoric, nodal volume: " + ", ".join(orders) + ".")
         write_section("Explicit solver: cantilever against beam theory", "\n".join(lines) + "\n")
 
     if args.finger_mm:
-        sweeps = [finger_sweep(h, args.finger_layers, args.pressures_kpa, args.equilibrium)
-                  for h in args.finger_mm]
-        lines = [f"Command: `{command}` ({machine}). Default finger, contact off, quasi-static "
+        sweeps = [finger_sweep(h, args.finger_layers, args.pressures_kpa, args.equilibrium,
+                               args.deviatoric) for h in args.finger_mm]
+        dev = "edge" if args.deviatoric == "auto" else args.deviatoric
+        lines = [f"Command: `{command}` ({machine}). Default finger, contact off, {dev} "
+                 "deviatoric strain, quasi-static "
                  f"({args.equilibrium}, residual tol {_tol(args.equilibrium):g}), "
                  f"{args.finger_layers} elements through the walls; "
                  "tip displacement from the settled state; min gap = smallest opening of "
@@ -184,7 +203,8 @@ def main(argv=None) -> int:
                 worst = max(abs(x["tip_dz_mm"] / y["tip_dz_mm"] - 1) for x, y in common)
                 lines.append(f"- Largest relative change of the tip dz between the two sizes "
                              f"below touch: {100 * worst:.2f} %.")
-        write_section("Explicit solver: finger tip against pressure, contact off",
+        title = "Explicit solver: finger tip against pressure, contact off"
+        write_section(title + ("" if dev == "edge" else ", element deviatoric strain"),
                       "\n".join(lines) + "\n")
     return 0
 

@@ -5,6 +5,8 @@ Warp kernels' forces (tests/test_performance.py) and a speed baseline (tools/ben
 Every formula is the one of ``warpfinger.kernels.fem`` / ``warpfinger.kernels.material``:
 
     F = Ds Dm^-1,  P_dev = 2 J^(-2/3) W'(I1b) (F - (I1 / 3) F^-T)   (J clamped at 1e-6),
+    edge scheme: P_dev(F_e) replaced by the mean over e's edges of P_dev(F_k),
+    F_k = sum_{e ni k} w_ke F_e (``warpfinger.smoothing``),
     f_i = -V0 P_dev Dm^-T e_i - p_vol dv_e/dx_i,  f_0 = -(f_1 + f_2 + f_3),
     p_vol = U'(det F) (element) or (1/4) sum_{a in e} U'(v_a / V_a) (nodal, Bonet & Burton),
     pressure face: each node gets -p a / 3 with a = (x1 - x0) x (x2 - x0) / 2,
@@ -19,6 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from warpfinger.smoothing import EdgeDomains, edge_domains
 
 J_FLOOR = 1.0e-6
 """Clamp of J inside the deviatoric terms, as in ``warpfinger.kernels.material``."""
@@ -51,22 +55,33 @@ class ReferenceModel:
     bulk: float
     gravity: np.ndarray
     nodal: bool = True
+    domains: EdgeDomains | None = None
 
     @classmethod
-    def from_model(cls, model, volumetric: str = "nodal") -> ReferenceModel:
-        """Copy ``model``'s device arrays (float32 values, held in float64)."""
+    def from_model(cls, model, volumetric: str = "nodal",
+                   deviatoric: str = "edge") -> ReferenceModel:
+        """Copy ``model``'s device arrays (float32 values, held in float64).
+
+        ``deviatoric``: ``edge`` (edge-smoothed, ``warpfinger.smoothing``) or ``element``.
+        """
+        if deviatoric not in ("edge", "element"):
+            raise ValueError(f"deviatoric = {deviatoric!r}: must be 'edge' or 'element'")
         mask = model.fixed_mask_np
+        rest_volume = model.tet_rest_volume.numpy().astype(np.float64)
+        domains = (edge_domains(model.mesh.tets, rest_volume) if deviatoric == "edge"
+                   else None)
         return cls(
             tets=model.tet_indices.numpy().astype(np.int64),
             dm_inv=model.tet_dm_inv.numpy().astype(np.float64),
-            rest_volume=model.tet_rest_volume.numpy().astype(np.float64),
+            rest_volume=rest_volume,
             node_rest_volume=model.node_rest_volume.numpy().astype(np.float64),
             inv_mass=model.node_inv_mass.numpy().astype(np.float64),
             fixed=np.stack([(mask & bit) != 0 for bit in (1, 2, 4)], axis=1),
             faces=model.pressure_faces.numpy().astype(np.int64).reshape(-1, 3),
             face_cavity=model.pressure_face_cavity.numpy().astype(np.int64),
             c10=model.c10, c20=model.c20, c30=model.c30, bulk=model.bulk,
-            gravity=np.asarray(model.gravity, dtype=np.float64), nodal=volumetric == "nodal")
+            gravity=np.asarray(model.gravity, dtype=np.float64), nodal=volumetric == "nodal",
+            domains=domains)
 
     @property
     def node_count(self) -> int:
@@ -104,8 +119,11 @@ def elastic_forces(ref: ReferenceModel, x: np.ndarray) -> np.ndarray:
     edges = xt[:, 1:] - xt[:, :1]                      # rows e1, e2, e3
     Ds = np.swapaxes(edges, 1, 2)                      # columns e1, e2, e3
     F = Ds @ ref.dm_inv
-    H = (-ref.rest_volume)[:, None, None] * (
-        yeoh_dev_pk1(F, ref.c10, ref.c20, ref.c30) @ np.swapaxes(ref.dm_inv, 1, 2))
+    if ref.domains is not None:
+        P = ref.domains.spread(yeoh_dev_pk1(ref.domains.average(F), ref.c10, ref.c20, ref.c30))
+    else:
+        P = yeoh_dev_pk1(F, ref.c10, ref.c20, ref.c30)
+    H = (-ref.rest_volume)[:, None, None] * (P @ np.swapaxes(ref.dm_inv, 1, 2))
     e1, e2, e3 = edges[:, 0], edges[:, 1], edges[:, 2]
     grad_v = np.stack([np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)], axis=1) / 6.0
     if ref.nodal:

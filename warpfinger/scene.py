@@ -430,6 +430,12 @@ class SolverConfig:
     """Warp device: ``cpu`` or ``cuda:N``."""
     volumetric: str = _key("volumetric", str, rule=choice("nodal", "element"), default="nodal")
     """``nodal``: locking-free nodal-averaged volume; ``element``: per-tet volume term."""
+    deviatoric: str = _key("deviatoric", str, rule=choice("auto", "edge", "element"),
+                           default="auto")
+    """Strain of the deviatoric (shape-changing) energy: ``edge``, smoothed over edge
+    domains (``warpfinger.smoothing``; accurate in bending with few elements through a
+    wall), or ``element``, each tet's own F. ``auto``: edge for the explicit solver,
+    element for XPBD (its constraints are per element)."""
     cfl_safety: float = _key("cfl_safety", rule=FRACTION, default=0.5)
     """Fraction of the estimated stable time step that is used."""
     damping: float = _key("damping_per_s", rule=NONNEG, default=0.0)
@@ -447,6 +453,12 @@ class SolverConfig:
     xpbd_substeps: int = _key("xpbd_substeps_per_frame", int, rule=NONNEG, default=0)
     """XPBD: substeps per output frame; 0 for the fewest that keep the substep below
     ``cfl_safety`` times the shear-wave limit (``SolverXPBD.stable_dt``)."""
+
+    def check(self, s="solver"):
+        if self.kind == "xpbd" and self.deviatoric == "edge":
+            _fail(s, "deviatoric", self.deviatoric,
+                  "is not available with kind = \"xpbd\" (its constraints are per element); "
+                  "use \"element\" or \"auto\"")
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,11 +1,14 @@
 """Explicit dynamics for the tetrahedral body: symplectic Euler with lumped mass.
 
-One step (``SolverExplicit.step``) is four kernel launches (kernels in
-``warpfinger.kernels.fem``): nodal volumes (pass A, nodal scheme only), element forces
-(deviatoric Yeoh + volumetric pressure, pass B: ``tet_force_metric_kernel``, which reads
-per-tet rest constants M = Dm^-1 Dm^-T, V0 from ``tet_metric`` and never forms F), follower
-pressure on the cavity walls, and the integrator, plus a point-load launch when the model
-has load nodes; they are recorded once per state pair and replayed. Each step reads
+One step (``SolverExplicit.step``) is a few kernel launches (kernels in
+``warpfinger.kernels.fem``): the elastic forces, follower pressure on the cavity walls
+and the integrator, plus a point-load launch when the model has load nodes; they are
+recorded once per state pair and replayed. Elastic forces, edge-smoothed deviatoric
+strain (``deviatoric = "edge"``, the default; ``warpfinger.smoothing``): F_e into the edge
+sums with the nodal volumes (pass A), P per edge (pass B), tet forces from the mean of
+the edges' P (pass C). Element deviatoric strain: nodal volumes (pass A, nodal scheme
+only), then ``tet_force_metric_kernel`` (deviatoric Yeoh + volumetric pressure from
+per-tet rest constants M = Dm^-1 Dm^-T, V0 in ``tet_metric``, never forming F). Each step reads
 ``state_in`` and writes ``state_out`` (the Newton signature); callers swap them.
 
 Precision: float32 throughout, with positions held as compensated sums
@@ -39,6 +42,7 @@ import warp as wp
 from warpfinger.errors import WarpfingerError
 from warpfinger.kernels import fem
 from warpfinger.model import Control, Model, State
+from warpfinger.smoothing import edge_domains
 
 
 class SimulationError(WarpfingerError):
@@ -77,6 +81,16 @@ class RelaxResult:
 
 
 _VOLUMETRIC = {"nodal": 1, "element": 0}
+_DEVIATORIC = ("edge", "element")
+
+
+def deviatoric_scheme(config, default: str = "edge") -> str:
+    """The deviatoric scheme of ``config`` (``auto`` -> ``default``), checked."""
+    value = getattr(config, "deviatoric", "auto")
+    value = default if value == "auto" else value
+    if value not in _DEVIATORIC:
+        raise ValueError(f"deviatoric = {value!r}: must be 'edge', 'element' or 'auto'")
+    return value
 
 
 def tet_metric(model: Model) -> np.ndarray:
@@ -108,6 +122,8 @@ class SolverExplicit:
         contact: A :class:`warpfinger.contact.ContactPenalty` (its forces are added to
             every force pass, its frequency to ``stable_dt``), or None for no contact.
         substrate: A :class:`warpfinger.substrate.SubstrateStrip` (the same way), or None.
+        deviatoric: ``edge`` or ``element``, overriding the config's (default: its
+            ``deviatoric``, ``auto`` meaning edge; see ``warpfinger.smoothing``).
     """
 
     dt_refresh_steps: int = 100
@@ -119,7 +135,7 @@ class SolverExplicit:
     needed; measured 2 / omega_max >= 0.89 min l_e / c_e, so omega_max dt <= 1.6 < 2)."""
 
     def __init__(self, model: Model, config=None, *, max_speed: float | None = None,
-                 contact=None, substrate=None):
+                 contact=None, substrate=None, deviatoric: str | None = None):
         self.model = model
         self.contact = contact
         self.substrate = substrate
@@ -127,6 +143,9 @@ class SolverExplicit:
         if volumetric not in _VOLUMETRIC:
             raise ValueError(f"volumetric = {volumetric!r}: must be 'nodal' or 'element'")
         self.volumetric = volumetric
+        self.deviatoric = deviatoric or deviatoric_scheme(config)
+        if self.deviatoric not in _DEVIATORIC:
+            raise ValueError(f"deviatoric = {self.deviatoric!r}: must be 'edge' or 'element'")
         self.cfl_safety = float(getattr(config, "cfl_safety", 0.5))
         self.damping = float(getattr(config, "damping", 0.0))
         c0 = math.sqrt((model.bulk + 4.0 / 3.0 * model.mu0) / model.density)
@@ -141,6 +160,15 @@ class SolverExplicit:
         self._node_inv_rest_volume = wp.array(
             (1.0 / model.node_rest_volume.numpy().astype(np.float64)).astype(np.float32),
             dtype=float, device=d)
+        self.domains = None
+        if self.deviatoric == "edge":
+            self.domains = edge_domains(model.mesh.tets, model.tet_rest_volume_np)
+            dom = self.domains
+            self._tet_edges = wp.array(dom.tet_edges.astype(np.int32), dtype=wp.int32, device=d)
+            self._edge_weight = wp.array(dom.weight.astype(np.float32), dtype=float, device=d)
+            self._edge_volume = wp.array(dom.volume.astype(np.float32), dtype=float, device=d)
+            self._edge_F = wp.zeros(dom.edge_count, dtype=wp.mat33, device=d)
+            self._edge_P = wp.zeros(dom.edge_count, dtype=wp.mat33, device=d)
 
     # --- forces and steps --------------------------------------------------------------
 
@@ -163,6 +191,8 @@ class SolverExplicit:
         state.particle_f.zero_()
         if elastic and self.volumetric == "nodal":
             state.node_volume.zero_()
+        if elastic and self.domains is not None:
+            self._edge_F.zero_()
 
     def _force_launches(self, state, control, elastic, record):
         """Launch (or, with ``record``, record and return) the force kernels."""
@@ -175,7 +205,20 @@ class SolverExplicit:
             if record:
                 cmds.append(cmd)
 
-        if elastic:
+        if elastic and self.domains is not None:
+            vol = _VOLUMETRIC[self.volumetric]
+            launch(fem.tet_gradient_scatter_kernel, m.tet_count,
+                   [state.particle_q, state.particle_q_lo, m.tet_indices, m.tet_dm_inv,
+                    self._tet_edges, self._edge_weight, vol],
+                   [self._edge_F, state.node_volume])
+            launch(fem.edge_stress_kernel, self.domains.edge_count,
+                   [self._edge_F, m.c10, m.c20, m.c30], [self._edge_P])
+            launch(fem.tet_force_smoothed_kernel, m.tet_count,
+                   [state.particle_q, state.particle_q_lo, m.tet_indices, m.tet_dm_inv,
+                    m.tet_rest_volume, self._tet_edges, self._edge_P, state.node_volume,
+                    self._node_inv_rest_volume, m.bulk, vol],
+                   [state.particle_f])
+        elif elastic:
             if self.volumetric == "nodal":
                 launch(fem.tet_volume_scatter_kernel, m.tet_count,
                        [state.particle_q, state.particle_q_lo, m.tet_indices],
@@ -207,7 +250,8 @@ class SolverExplicit:
                   state_in.particle_f, state_in.node_volume, state_out.particle_q,
                   state_out.particle_q_lo, state_out.particle_qd, control.pressure,
                   control.point_force, control.target, m.fixed_mask, m.load_nodes,
-                  m.load_weights, m.node_inv_mass, m.gravity, self.volumetric)
+                  m.load_weights, m.node_inv_mass, m.gravity, self.volumetric,
+                  self.deviatoric)
         key = (id(state_in), id(state_out), id(control))
         entry = self._launch_cache.get(key)
         if entry is None or any(a is not b for a, b in zip(entry[0], arrays)):
@@ -321,19 +365,33 @@ class SolverExplicit:
         """Elastic, kinetic and gravitational potential energy [J] (float64 sums).
 
         ``elastic`` is the discrete energy whose negative gradient ``compute_forces``
-        returns (with the nodal volumetric term for the nodal scheme); ``gravity`` is
+        returns (with the nodal volumetric term for the nodal scheme, the edge domains'
+        deviatoric energy for the edge scheme); ``gravity`` is
         -sum_a m_a g . x_a, zero at the origin.
         """
         m = self.model
         d = m.device
         e_tet = wp.zeros(m.tet_count, dtype=float, device=d)
         nodal = self.volumetric == "nodal"
+        smoothed = self.domains is not None
+        # Edge scheme: the per-tet kernel gives the element volume term only (C_i0 = 0).
+        c = (0.0, 0.0, 0.0) if smoothed else (m.c10, m.c20, m.c30)
         wp.launch(fem.tet_energy_kernel, dim=m.tet_count,
                   inputs=[state.particle_q, state.particle_q_lo, m.tet_indices, m.tet_dm_inv,
-                          m.tet_rest_volume, m.c10, m.c20, m.c30, m.bulk,
-                          _VOLUMETRIC[self.volumetric]],
+                          m.tet_rest_volume, *c, m.bulk, _VOLUMETRIC[self.volumetric]],
                   outputs=[e_tet], device=d)
         elastic = float(np.sum(e_tet.numpy(), dtype=np.float64))
+        if smoothed:
+            edge_F = wp.zeros(self.domains.edge_count, dtype=wp.mat33, device=d)
+            wp.launch(fem.tet_gradient_scatter_kernel, dim=m.tet_count,
+                      inputs=[state.particle_q, state.particle_q_lo, m.tet_indices,
+                              m.tet_dm_inv, self._tet_edges, self._edge_weight, 0],
+                      outputs=[edge_F, state.node_volume], device=d)
+            e_edge = wp.zeros(self.domains.edge_count, dtype=float, device=d)
+            wp.launch(fem.edge_energy_kernel, dim=self.domains.edge_count,
+                      inputs=[edge_F, self._edge_volume, m.c10, m.c20, m.c30],
+                      outputs=[e_edge], device=d)
+            elastic += float(np.sum(e_edge.numpy(), dtype=np.float64))
         if nodal:
             vol = wp.zeros(m.node_count, dtype=float, device=d)
             wp.launch(fem.tet_volume_scatter_kernel, dim=m.tet_count,

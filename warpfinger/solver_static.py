@@ -53,7 +53,7 @@ import scipy.sparse.linalg as spla
 
 from warpfinger.model import Model, State, Control
 from warpfinger.reference_numpy import ReferenceModel, elastic_forces, pressure_forces
-from warpfinger.solver_explicit import SimulationError
+from warpfinger.solver_explicit import SimulationError, deviatoric_scheme
 
 _H = 1.0e-30
 """Complex step [m]: far below any length, so Im f(x + i h) / h is f'(x) to rounding."""
@@ -89,16 +89,9 @@ def _cross(a, b):
                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
-def _element_force(ref: ReferenceModel, xt, p_vol):
-    """Element forces (E, 4, 3) at element positions ``xt`` (E, 4, 3), complex-safe.
-
-    Deviatoric Yeoh (``reference_numpy.yeoh_dev_pk1``'s formula, J > 0 assumed) plus
-    -p dv_e/dx with ``p_vol`` (E,) held (nodal scheme), or with p = K (J - 1) live
-    (``p_vol=None``, element scheme).
-    """
-    edges = xt[:, 1:] - xt[:, :1]
-    Ds = np.swapaxes(edges, 1, 2)
-    F = Ds @ ref.dm_inv
+def _dev_pk1(ref: ReferenceModel, F):
+    """(P_dev, J) of ``F`` (..., 3, 3): ``reference_numpy.yeoh_dev_pk1``'s formula with
+    J > 0 assumed, complex-safe."""
     f0, f1, f2 = F[..., :, 0], F[..., :, 1], F[..., :, 2]
     cof = np.stack([_cross(f1, f2), _cross(f2, f0), _cross(f0, f1)], axis=-1)
     J = np.einsum("...i,...i->...", f0, cof[..., :, 0])
@@ -106,7 +99,22 @@ def _element_force(ref: ReferenceModel, xt, p_vol):
     I1 = np.einsum("...ij,...ij->...", F, F)
     a = Jm * I1 - 3.0
     dW = ref.c10 + a * (2.0 * ref.c20 + 3.0 * ref.c30 * a)
-    P = (2.0 * Jm * dW)[..., None, None] * (F - (I1 / (3.0 * J))[..., None, None] * cof)
+    return (2.0 * Jm * dW)[..., None, None] * (F - (I1 / (3.0 * J))[..., None, None] * cof), J
+
+
+def _element_force(ref: ReferenceModel, xt, p_vol, deviatoric=True):
+    """Element forces (E, 4, 3) at element positions ``xt`` (E, 4, 3), complex-safe.
+
+    Deviatoric Yeoh of the element's own F (``deviatoric=False``: none, the edge scheme's
+    is assembled apart) plus -p dv_e/dx with ``p_vol`` (E,) held (nodal scheme), or with
+    p = K (J - 1) live (``p_vol=None``, element scheme).
+    """
+    edges = xt[:, 1:] - xt[:, :1]
+    Ds = np.swapaxes(edges, 1, 2)
+    F = Ds @ ref.dm_inv
+    P, J = _dev_pk1(ref, F)
+    if not deviatoric:
+        P = np.zeros_like(P)
     H = (-ref.rest_volume)[:, None, None] * (P @ np.swapaxes(ref.dm_inv, 1, 2))
     e1, e2, e3 = edges[:, 0], edges[:, 1], edges[:, 2]
     grad_v = np.stack([_cross(e2, e3), _cross(e3, e1), _cross(e1, e2)], axis=1) / 6.0
@@ -195,6 +203,7 @@ class SolverStatic:
     min_increment: float = 1.0 / 256.0
     """Smallest homotopy increment before the solve gives up."""
 
+
     def __init__(self, model: Model, config=None, *, contact=None, substrate=None):
         if substrate is not None:
             raise ValueError("the Newton static solver does not model bend-sensor substrates "
@@ -202,11 +211,13 @@ class SolverStatic:
         self.model = model
         self.contact = contact
         self.volumetric = getattr(config, "volumetric", "nodal")
-        self.ref = ReferenceModel.from_model(model, self.volumetric)
+        self.deviatoric = deviatoric_scheme(config)
+        self.ref = ReferenceModel.from_model(model, self.volumetric, self.deviatoric)
         ref = self.ref
         n = ref.node_count
         self.mass = model.node_mass_np.astype(np.float64)
         self.free = ~ref.fixed.ravel()
+        self._G = None  # edge scheme: F_k = G x, built at the first tangent
         self._indices = None  # sparsity patterns, built at the first tangent (2.3 kB / tet)
         self._node_stiffness = ref.bulk / ref.node_rest_volume           # d^2 E / d v_a^2
         self._shape = (3 * n, 3 * n)
@@ -238,9 +249,11 @@ class SolverStatic:
         edges = xt[:, 1:] - xt[:, :1]
         F = np.swapaxes(edges, 1, 2) @ ref.dm_inv
         J = np.linalg.det(F)
-        a = J ** (-2.0 / 3.0) * np.einsum("...ij,...ij->...", F, F) - 3.0
+        Fd, Vd = (F, ref.rest_volume) if ref.domains is None else (
+            ref.domains.average(F), ref.domains.volume)
+        a = np.linalg.det(Fd) ** (-2.0 / 3.0) * np.einsum("...ij,...ij->...", Fd, Fd) - 3.0
         w = a * (ref.c10 + a * (ref.c20 + a * ref.c30))
-        total = float(np.dot(ref.rest_volume, w))
+        total = float(np.dot(Vd, w))
         if ref.nodal:
             # The current volume itself (det Ds / 6), as the forces use it; J V_e differs
             # by the float32 rounding of V_e and Dm^-1 (measured 1e-5 of the gradient).
@@ -297,8 +310,9 @@ class SolverStatic:
     def tangent_parts(self, x: np.ndarray, pressure):
         """(K_local, B): K = K_local + B^T diag(K / V_a) B, B = dv/dx (None: element scheme).
 
-        K_local couples the nodes of one element (or face, or contact pair) only; the
-        second-ring coupling of the nodal volume stays factored, for the augmented solve.
+        K_local couples the nodes of one element (or face, or contact pair; with the edge
+        scheme, the nodes around one edge) only; the second-ring coupling of the nodal
+        volume stays factored, for the augmented solve.
         """
         ref = self.ref
         rows, cols, face_rows, face_cols, b_rows, b_cols = self._patterns()
@@ -311,10 +325,13 @@ class SolverStatic:
             v_a = np.bincount(ref.tets.ravel(), weights=np.repeat(v_e, 4), minlength=ref.node_count)
             u_a = ref.bulk * (v_a / ref.node_rest_volume - 1.0)
             p_vol = u_a[ref.tets].mean(axis=1)
-            ke = _complex_jacobian(lambda xc: _element_force(ref, xc, p_vol), xt)
         else:
-            ke = _complex_jacobian(lambda xc: _element_force(ref, xc, None), xt)
+            p_vol = None
+        dev = ref.domains is None
+        ke = _complex_jacobian(lambda xc: _element_force(ref, xc, p_vol, dev), xt)
         K = sp.coo_matrix((ke.ravel(), (rows, cols)), shape=self._shape).tocsr()
+        if not dev:
+            K = K + self._edge_tangent(xt)
         if ref.nodal:
             vals = (0.25 * gv[:, None, :, :].repeat(4, axis=1)).ravel()   # (e, a, b, k)
             B = sp.coo_matrix((vals, (b_rows, b_cols)),
@@ -331,6 +348,44 @@ class SolverStatic:
         if self.contact is not None:
             K = K + self._contact_tangent(x)
         return K, B
+
+    def _edge_gradient(self):
+        """G (9 D x 3 n): the smoothed F_k of every edge domain, row 9 k + 3 i + j, as a
+        linear map of the positions (F_k[i, j] = sum_e w_ke sum_a x_a[i] dN_a/dX_j)."""
+        if self._G is None:
+            ref, dom = self.ref, self.ref.domains
+            grads = np.concatenate([-ref.dm_inv.sum(axis=1, keepdims=True), ref.dm_inv],
+                                   axis=1)                               # (E, 4 nodes, 3 X)
+            # (E, 6 edges, 4 nodes, 3 i, 3 j)
+            vals = np.broadcast_to(dom.weight[:, :, None, None, None]
+                                   * grads[:, None, :, None, :], (len(ref.tets), 6, 4, 3, 3))
+            k = dom.tet_edges[:, :, None, None, None]
+            i = np.arange(3)[None, None, None, :, None]
+            j = np.arange(3)[None, None, None, None, :]
+            a = ref.tets[:, None, :, None, None]
+            rows = np.broadcast_to(9 * k + 3 * i + j, vals.shape).ravel()
+            cols = np.broadcast_to(3 * a + i, vals.shape).ravel()
+            self._G = sp.coo_matrix((vals.ravel(), (rows, cols)),
+                                    shape=(9 * dom.edge_count, self._shape[0])).tocsr()
+        return self._G
+
+    def _edge_tangent(self, xt):
+        """G^T blockdiag(V_k dP/dF(F_k)) G, the edge scheme's deviatoric tangent, with
+        dP/dF (9 x 9 per edge) by complex step on the smoothed F_k."""
+        ref, dom = self.ref, self.ref.domains
+        F = np.swapaxes(xt[:, 1:] - xt[:, :1], 1, 2) @ ref.dm_inv
+        Fk = dom.average(F).astype(np.complex128)
+        C = np.empty((dom.edge_count, 9, 9))
+        for s in range(9):
+            r, c = divmod(s, 3)
+            Fk[:, r, c] += 1j * _H
+            C[:, :, s] = _dev_pk1(ref, Fk)[0].reshape(-1, 9).imag / _H
+            Fk[:, r, c] -= 1j * _H
+        C *= dom.volume[:, None, None]
+        D = dom.edge_count
+        Cb = sp.bsr_matrix((C, np.arange(D), np.arange(D + 1)), shape=(9 * D, 9 * D))
+        G = self._edge_gradient()
+        return (G.T @ (Cb @ G)).tocsr()
 
     # --- contact ---------------------------------------------------------------------
 

@@ -54,7 +54,8 @@ import warp as wp
 from warpfinger.kernels import fem
 from warpfinger.kernels import xpbd as kx
 from warpfinger.model import Control, Model, State
-from warpfinger.solver_explicit import RelaxResult, SimulationError, SolverExplicit
+from warpfinger.solver_explicit import (RelaxResult, SimulationError, SolverExplicit,
+                                        deviatoric_scheme)
 
 __all__ = ["SolverXPBD", "SimulationError", "RelaxResult", "greedy_colours"]
 
@@ -178,6 +179,9 @@ class SolverXPBD:
         self.volumetric = getattr(config, "volumetric", "nodal")
         if self.volumetric not in _VOLUMETRIC:
             raise ValueError(f"volumetric = {self.volumetric!r}: must be 'nodal' or 'element'")
+        if deviatoric_scheme(config, default="element") != "element":
+            raise ValueError("deviatoric = 'edge' is not available with XPBD (its constraints "
+                             "are per element); use 'element' or 'auto'")
         self.cfl_safety = float(getattr(config, "cfl_safety", 0.5))
         self.damping = float(getattr(config, "damping", 0.0))
         self.iterations = int(getattr(config, "xpbd_iterations", None) or 2)
@@ -185,7 +189,8 @@ class SolverXPBD:
         if self.iterations < 1:
             raise ValueError(f"iterations = {self.iterations}: must be >= 1")
         # The explicit solver supplies forces (clamp reaction, residuals), energies, checks.
-        self.forces = SolverExplicit(model, config, max_speed=max_speed, contact=contact)
+        self.forces = SolverExplicit(model, config, max_speed=max_speed, contact=contact,
+                                     deviatoric="element")
         self.max_speed = self.forces.max_speed
         d = model.device
         tets = model.mesh.tets
