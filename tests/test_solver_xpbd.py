@@ -192,7 +192,8 @@ def test_uniaxial_stretch_matches_closed_form_and_explicit():
     F_ref = np.diag([stretch, s_ref, s_ref])
     # Explicit: the relaxation leaves about tol = 1e-6 of the 1.2 mm lateral motion, and
     # float32 F (1e-7) is amplified by K / mu0 = 50 in the lateral strain: 1e-5 of F.
-    F = relaxed_gradient(SolverExplicit(model, scene.solver), model, stretch, 1e-6)
+    explicit = SolverExplicit(model, scene.solver, deviatoric="element")
+    F = relaxed_gradient(explicit, model, stretch, 1e-6)
     assert np.abs(F - F_ref).max() <= 1e-5
     # XPBD: its fixed point differs from the equilibrium by O(h^2) (the sweeps move each
     # node by h^2 f_j / m per constraint, along gradients taken at different iterates;
@@ -231,7 +232,8 @@ def tip_deflection(solver, scene, mesh, model):
 @pytest.mark.slow
 def test_cantilever_tip_matches_explicit(cantilever):
     scene, mesh, model = cantilever
-    ref = tip_deflection(SolverExplicit(model, scene.solver), scene, mesh, model)
+    explicit = SolverExplicit(model, scene.solver, deviatoric="element")
+    ref = tip_deflection(explicit, scene, mesh, model)
     tip = tip_deflection(SolverXPBD(model, Config(iterations=2)), scene, mesh, model)
     # The same discrete energy; XPBD's fixed point is O(h^2) off its equilibrium
     # (test_uniaxial_stretch...), 0.3 % at the relaxation's substep on a finer beam
@@ -252,7 +254,7 @@ def test_finger_quasi_static_tip_matches_explicit_by_continuation():
     probes = make_probes(scene, mesh)
     tol = 1e-3
     state, control = model.state(), model.control()
-    explicit = SolverExplicit(model, scene.solver)
+    explicit = SolverExplicit(model, scene.solver, deviatoric="element")
     assert explicit.relax(state, control, tol=tol).converged
     settled = state.positions()
     tip0 = probes.read(settled)[0]

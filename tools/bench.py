@@ -64,7 +64,8 @@ def machine() -> dict:
 class WarpExplicit:
     """SolverExplicit.step with pressure, clamp and gravity (dt refreshed as advance does)."""
 
-    def __init__(self, scene, mesh, *, contact: bool = False, legacy: bool = False):
+    def __init__(self, scene, mesh, *, contact: bool = False, legacy: bool = False,
+                 deviatoric: str | None = None):
         from warpfinger.contact import ContactPenalty
         from warpfinger.model import build_model
         from warpfinger.solver_explicit import SolverExplicit
@@ -72,7 +73,8 @@ class WarpExplicit:
         self.model = build_model(scene, mesh)
         cp = ContactPenalty.from_config(self.model, scene.contact) if contact else None
         cls = legacy_solver_class() if legacy else SolverExplicit
-        self.solver = cls(self.model, scene.solver, contact=cp)
+        self.solver = cls(self.model, scene.solver, contact=cp,
+                          deviatoric="element" if legacy else deviatoric)
         self.a, self.b, self.control = self.model.state(), self.model.state(), self.model.control()
         self.control.set_pressure(PRESSURE)
         self.dt = self.solver.stable_dt(self.a)
@@ -91,7 +93,8 @@ class WarpExplicit:
 
 
 def legacy_solver_class():
-    """SolverExplicit with the element force pass of before (F, ``yeoh_dev_pk1``, ``pow``)."""
+    """SolverExplicit with the element force pass of before (F, ``yeoh_dev_pk1``, ``pow``;
+    element deviatoric strain)."""
     from warpfinger.kernels import fem
     from warpfinger.solver_explicit import _VOLUMETRIC, SolverExplicit
 
@@ -196,6 +199,7 @@ class XPBD:
 
 def contenders(scene, mesh, quick: bool) -> dict:
     out = {"warp": lambda: WarpExplicit(scene, mesh),
+           "warp, element strain": lambda: WarpExplicit(scene, mesh, deviatoric="element"),
            "warp, before": lambda: WarpExplicit(scene, mesh, legacy=True),
            "warp + contact": lambda: WarpExplicit(scene, mesh, contact=True),
            "numpy": lambda: NumpyStep(scene, mesh)}
@@ -360,22 +364,24 @@ def markdown(info, rows, batch, studies, args) -> str:
         "",
         f"All at {PRESSURE / 1e3:g} kPa on every cavity, clamp and gravity on, stable step "
         "refreshed every 100 steps. warp: `SolverExplicit.step` (Yeoh, nodal volumetric "
-        "term); warp, before: the same with the element force pass of before this change "
-        "(F formed, `pow`); numpy: `warpfinger.reference_numpy.step`, float64; newton: "
+        "term, edge-smoothed deviatoric strain, three passes); warp, element strain: the "
+        "same with the plain element's deviatoric strain (one fused pass from per-tet rest "
+        "constants); warp, before: the element strain with the force pass of before that "
+        "one (F formed, `pow`); numpy: `warpfinger.reference_numpy.step`, float64; newton: "
         "`SolverSemiImplicit` (neo-Hookean, same mu and lambda, no pressure, contact off; its "
         "surface triangles, with zero stiffness, are still evaluated); xpbd: one "
         "`SolverXPBD` substep.",
         ""]
     keys = list(rows[0]["rates"])
     lines.append("| mesh | tets | " + " | ".join(f"{k} [M/s]" for k in keys)
-                 + " | warp / before | warp / numpy | warp / newton |")
+                 + " | warp / element strain | warp / numpy | warp / newton |")
     lines.append("|---|---|" + "---|" * (len(keys) + 3))
     for r in rows:
         rt = r["rates"]
         ratio = (lambda k: f"{rt['warp'] / rt[k]:.2f}" if k in rt else "n/a")
         lines.append(f"| {r['label']} | {r['tets']:,} | "
                      + " | ".join(f"{rt[k] / 1e6:.3g}" for k in keys)
-                     + f" | {ratio('warp, before')} | {ratio('numpy')} | "
+                     + f" | {ratio('warp, element strain')} | {ratio('numpy')} | "
                      f"{ratio('newton semi-implicit')} |")
     if "xpbd substep" in keys:
         dts = [f"{r['label']}: xpbd {r['dt']['xpbd substep'] * 1e6:.3g} us, explicit "

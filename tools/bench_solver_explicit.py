@@ -1,7 +1,10 @@
 """Throughput of the explicit solver: tet-steps per second of SolverExplicit.step.
-Default PneuNet mesh at 10 kPa, both volumetric options, one device (CPU runs on one core).
+Default PneuNet mesh at 10 kPa, the edge-smoothed and the element deviatoric strain (nodal
+volume) and the element volume option, interleaved, median of ``--repeats`` runs; one
+device (a CPU launch runs on one core).
 
-Usage: python tools/bench_solver_explicit.py [--device cpu] [--steps 300] [--max-size-mm 3]
+Usage: python tools/bench_solver_explicit.py [--device cpu] [--steps 300] [--repeats 3]
+       [--max-size-mm 3]
 """
 
 from __future__ import annotations
@@ -17,8 +20,9 @@ from warpfinger.scene import load_scene
 from warpfinger.solver_explicit import SolverExplicit
 
 
-def bench(volumetric: str, device: str, steps: int, max_size_mm: float | None) -> None:
-    overrides = [f'solver.volumetric="{volumetric}"']
+def bench(volumetric: str, deviatoric: str, device: str, steps: int,
+          max_size_mm: float | None) -> dict:
+    overrides = [f'solver.volumetric="{volumetric}"', f'solver.deviatoric="{deviatoric}"']
     if max_size_mm is not None:
         overrides.append(f"mesh.max_size_mm={max_size_mm}")
     scene = load_scene("pneunet", overrides)
@@ -40,9 +44,8 @@ def bench(volumetric: str, device: str, steps: int, max_size_mm: float | None) -
     wp.synchronize_device(device)
     elapsed = time.perf_counter() - start
     solver.check(a, steps, steps * dt)
-    rate = model.tet_count * steps / elapsed
-    print(f"{volumetric:8s} {model.tet_count:7d} tets  {elapsed / steps * 1e3:7.3f} ms/step  "
-          f"{rate / 1e6:6.2f} M tet-steps/s  (dt = {dt:.3g} s, device {device})")
+    return {"tets": model.tet_count, "ms": elapsed / steps * 1e3,
+            "rate": model.tet_count * steps / elapsed, "dt": dt}
 
 
 def main() -> None:
@@ -50,12 +53,22 @@ def main() -> None:
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--device", default="cpu")
     p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--max-size-mm", type=float, default=None,
                    help="mesh size (default: the scene's)")
     args = p.parse_args()
     wp.config.quiet = True
-    for volumetric in ("nodal", "element"):
-        bench(volumetric, args.device, args.steps, args.max_size_mm)
+    combos = [("nodal", "edge"), ("nodal", "element"), ("element", "edge")]
+    runs = {c: [] for c in combos}
+    for _ in range(args.repeats):
+        for c in combos:
+            runs[c].append(bench(*c, args.device, args.steps, args.max_size_mm))
+    print("| volumetric | deviatoric | tets | ms per step (median) | M tet-steps/s | dt [us] |")
+    print("|---|---|---|---|---|---|")
+    for (vol, dev), rs in runs.items():
+        ms = sorted(r["ms"] for r in rs)[len(rs) // 2]
+        print(f"| {vol} | {dev} | {rs[0]['tets']:,} | {ms:.3f} | "
+              f"{rs[0]['tets'] / ms / 1e3:.2f} | {rs[-1]['dt'] * 1e6:.3g} |")
 
 
 if __name__ == "__main__":

@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     def contact():
         return ContactPenalty.from_config(model, scene.contact)
 
-    ex = SolverExplicit(model, scene.solver, contact=contact())
+    ex = SolverExplicit(model, scene.solver, contact=contact(), deviatoric="element")
     settled, control = model.state(), model.control()
     assert ex.relax(settled, control, tol=1e-4).converged
     ref, wall_ex, steps_ex = run(ex, model, probes, settled, spec.schedule, frames, rate)

@@ -91,7 +91,7 @@ def cantilever_study(h_mm: float, layers: int, runs) -> tuple[list, float, int]:
             NOT_CONVERGED.append((type(solver).__name__, 0.0, result.motion))
         return (probes.read(state.positions())[0] - tip0)[2], time.perf_counter() - start
 
-    ref, _ = tip(SolverExplicit(model, scene.solver))
+    ref, _ = tip(SolverExplicit(model, scene.solver, deviatoric="element"))
     rows = []
     for cfl, n in runs:
         solver = SolverXPBD(model, _Config(scene.solver, n))
@@ -152,7 +152,8 @@ def main(argv=None) -> int:
     scene, mesh, model = finger(args.finger_mm, args.layers, contact)
     probes = make_probes(scene, mesh)
     pa = [k * 1e3 for k in args.pressures_kpa]
-    ex = SolverExplicit(model, scene.solver, contact=contact_of(scene, model))
+    ex = SolverExplicit(model, scene.solver, contact=contact_of(scene, model),
+                        deviatoric="element")
     ref, t_ex = tips(ex, model, probes, pa)
     print(f"explicit {t_ex:.0f} s", [f"{r[2] * 1e3:.3f}" for r in ref], flush=True)
     xs = SolverXPBD(model, _Config(scene.solver, args.iterations),
@@ -163,8 +164,8 @@ def main(argv=None) -> int:
     study = []
     first = args.study_kpa == args.pressures_kpa[0]  # the first solve is a direct one
     ref_s = ref[:1] if first else tips(
-        SolverExplicit(model, scene.solver, contact=contact_of(scene, model)), model, probes,
-        [args.study_kpa * 1e3])[0]
+        SolverExplicit(model, scene.solver, contact=contact_of(scene, model),
+                       deviatoric="element"), model, probes, [args.study_kpa * 1e3])[0]
     runs = [(c, args.iterations) for c in args.study_cfl]
     runs += [(SolverXPBD.relax_cfl, n) for n in args.study_iterations if n != args.iterations]
     for cfl, n in runs:

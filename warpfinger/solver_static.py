@@ -16,7 +16,12 @@
   (complex-stepped with p_e held), and B^T diag(K / V_a) B with B = dv / dx (rows: nodes),
   which couples every node to its second ring. Follower pressure contributes the exact
   load stiffness of -p a / 6 per face node (a non-symmetric matrix on an open surface,
-  symmetric on a closed cavity), complex-stepped per face. Contact adds the
+  symmetric on a closed cavity), complex-stepped per face. With the edge-smoothed
+  deviatoric strain (``warpfinger.smoothing``) the deviatoric part is G^T C G instead, G
+  the constant map from positions to the edge domains' F_k and C block diagonal with
+  V_k dP/dF(F_k) (9 x 9, complex-stepped per edge); it couples the nodes around each
+  edge, so the factorisation fills more (measured 3x the element scheme's LU time at
+  7,650 tets). Contact adds the
   Gauss-Newton part k_s g g^T of each active vertex-triangle pair (g = dd/dx, the
   curvature of the distance dropped), which keeps the matrix positive semi-definite;
 - the linear systems are solved by sparse LU (``scipy.sparse.linalg.splu``) on the free
@@ -240,7 +245,7 @@ class SolverStatic:
     def energy(self, x: np.ndarray, pressure, f_const) -> float:
         """Total potential Pi(x) [J] whose negative gradient is ``residual`` (closed cavities).
 
-        Pi = sum_e V_e W_dev(F_e) + volumetric + (p / 6) sum_faces x0 . (x1 x x2)
+        Pi = sum_e V_e W_dev(F_e) (edge scheme: sum_k V_k W_dev(F_k)) + volumetric + (p / 6) sum_faces x0 . (x1 x x2)
         - sum_a f_a . x_a (+ contact), the pressure term being -p times the cavity volume
         (faces wound into the cavity).
         """
