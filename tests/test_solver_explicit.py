@@ -567,7 +567,7 @@ def test_cantilever_nodal_richardson_limit_matches_beam_theory():
 
 @pytest.mark.slow
 def test_cantilever_edge_smoothed_meets_beam_theory_at_the_default_mesh():
-    # The default scheme (edge-smoothed deviatoric strain, nodal volume) at three meshes.
+    # The edge-smoothed deviatoric strain with the nodal volume, at three meshes.
     # Measured delta / delta_T: 0.9487, 0.9710, 0.9804 at h = 2.5, 1.667, 1.25 mm (and
     # 0.9790 at 0.833 mm, VALIDATION.md), against 0.598, 0.754, 0.839 for plain tets.
     hs = (2.5, 5.0 / 3.0, 1.25)

@@ -120,6 +120,8 @@ def touch_pressure(rows) -> float | None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--cantilever-mm", type=float, nargs="*", default=[5.0, 2.5, 5 / 3, 1.25])
+    ap.add_argument("--cantilever-deviatoric", choices=("edge", "element"), nargs="+",
+                    default=["edge", "element"], help="deviatoric schemes of the cantilever")
     ap.add_argument("--element-mm", type=float, nargs="*", default=[2.5])
     ap.add_argument("--finger-mm", type=float, nargs="*", default=[3.0, 2.0])
     ap.add_argument("--finger-layers", type=int, default=2)
@@ -127,8 +129,6 @@ def main(argv=None) -> int:
                     help="static solver of the finger levels (default newton)")
     ap.add_argument("--deviatoric", choices=("auto", "edge", "element"), default="auto",
                     help="deviatoric strain of the finger sweep (default: the scene's)")
-    ap.add_argument("--linear-tets", action="store_true",
-                    help="also run the cantilever meshes with the element deviatoric strain")
     ap.add_argument("--pressures-kpa", type=float, nargs="*",
                     default=[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0])
     args = ap.parse_args(argv)
@@ -136,11 +136,10 @@ def main(argv=None) -> int:
     command = "python tools/validate_solver.py " + " ".join(sys.argv[1:])
 
     if args.cantilever_mm or args.element_mm:
-        rows = [cantilever(h, "nodal", args.equilibrium) for h in args.cantilever_mm]
-        if args.linear_tets:
-            rows += [cantilever(h, "nodal", args.equilibrium, "element")
-                     for h in args.cantilever_mm]
-        rows += [cantilever(h, "element", args.equilibrium) for h in args.element_mm]
+        rows = [cantilever(h, "nodal", args.equilibrium, dev)
+                for dev in args.cantilever_deviatoric for h in args.cantilever_mm]
+        rows += [cantilever(h, "element", args.equilibrium, dev)
+                 for dev in args.cantilever_deviatoric for h in args.element_mm]
         lines = [f"Command: `{command}` ({machine}). Cantilever scene, g = 0.005 m/s^2, "
                  f"nu = 0.49, static ({args.equilibrium}) to residual {_tol(args.equilibrium):g}. "
                  "delta_T is Timoshenko (Euler-Bernoulli q L^4 / (8 E I) plus "
@@ -171,7 +170,7 @@ def main(argv=None) -> int:
     if args.finger_mm:
         sweeps = [finger_sweep(h, args.finger_layers, args.pressures_kpa, args.equilibrium,
                                args.deviatoric) for h in args.finger_mm]
-        dev = "edge" if args.deviatoric == "auto" else args.deviatoric
+        dev = "element" if args.deviatoric == "auto" else args.deviatoric
         lines = [f"Command: `{command}` ({machine}). Default finger, contact off, {dev} "
                  "deviatoric strain, quasi-static "
                  f"({args.equilibrium}, residual tol {_tol(args.equilibrium):g}), "
@@ -204,7 +203,7 @@ def main(argv=None) -> int:
                 lines.append(f"- Largest relative change of the tip dz between the two sizes "
                              f"below touch: {100 * worst:.2f} %.")
         title = "Explicit solver: finger tip against pressure, contact off"
-        write_section(title + ("" if dev == "edge" else ", element deviatoric strain"),
+        write_section(title + ("" if dev == "element" else ", edge-smoothed deviatoric strain"),
                       "\n".join(lines) + "\n")
     return 0
 

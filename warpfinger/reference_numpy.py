@@ -59,7 +59,7 @@ class ReferenceModel:
 
     @classmethod
     def from_model(cls, model, volumetric: str = "nodal",
-                   deviatoric: str = "edge") -> ReferenceModel:
+                   deviatoric: str = "element") -> ReferenceModel:
         """Copy ``model``'s device arrays (float32 values, held in float64).
 
         ``deviatoric``: ``edge`` (edge-smoothed, ``warpfinger.smoothing``) or ``element``.

@@ -42,14 +42,9 @@ QUICK_OVERRIDES = (
     "pressure.ramp_s=0.1", "pressure.hold_s=0.05", "pressure.release_s=0.1",
     "pressure.random.duration_s=0.5", "pressure.random.step_min_s=0.1",
     "pressure.random.step_max_s=0.15", "pressure.random.ramp_s=0.05",
-    'solver.deviatoric="element"',
 )
 """Scene overrides of ``--quick``: the coarse mesh and short schedules (same finger,
-material, contact and pressures). The coarse mesh keeps the plain element's deviatoric
-strain: with one element through the walls, the edge-smoothed strain (softer, closer to
-the converged finger) lets the floor of the first gap, a single element across, fold onto
-the wall at 19 kPa (an element inverted 0.07 s into the 0.1 s ramp), while the stiffer
-plain element keeps the quick run through all four cases."""
+material, contact and pressures)."""
 SUBSTRATE_OVERRIDE = "substrate.enabled=true"
 SENSOR_KINDS = ("deflection", "bend")
 """The paper's simulation read deflections; its experiment, bend sensors."""

@@ -434,8 +434,8 @@ class SolverConfig:
                            default="auto")
     """Strain of the deviatoric (shape-changing) energy: ``edge``, smoothed over edge
     domains (``warpfinger.smoothing``; accurate in bending with few elements through a
-    wall), or ``element``, each tet's own F. ``auto``: edge for the explicit solver,
-    element for XPBD (its constraints are per element)."""
+    wall, but see ``warpfinger.smoothing`` on large strain), or ``element``, each tet's
+    own F. ``auto``: element (XPBD has only that: its constraints are per element)."""
     cfl_safety: float = _key("cfl_safety", rule=FRACTION, default=0.5)
     """Fraction of the estimated stable time step that is used."""
     damping: float = _key("damping_per_s", rule=NONNEG, default=0.0)

@@ -27,6 +27,12 @@ Properties the tests check: under an affine motion every F_e is the same F, so F
 modes); at rest the deviatoric energy is a convex quadratic form of the strain, so
 Jensen's inequality makes the smoothed stiffness no larger than the element one (the
 element-based stable time step stays safe).
+
+Limitation, measured (docs/method.md): at large strain the pair leaves a single element's
+shape too little stiffness. The nodal volume constrains only node-averaged volumes and the
+smoothed deviator only edge-averaged shapes, so individual tets can collapse: on the 6 mm
+finger ramped to 16 kPa the smallest element volume ratio fell to 0.10 at 12.5 kPa
+(plain element: 0.46) and the stable step with it. Hence opt-in (``deviatoric = "edge"``).
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ One step (``SolverExplicit.step``) is a few kernel launches (kernels in
 ``warpfinger.kernels.fem``): the elastic forces, follower pressure on the cavity walls
 and the integrator, plus a point-load launch when the model has load nodes; they are
 recorded once per state pair and replayed. Elastic forces, edge-smoothed deviatoric
-strain (``deviatoric = "edge"``, the default; ``warpfinger.smoothing``): F_e into the edge
+strain (``deviatoric = "edge"``, opt-in; ``warpfinger.smoothing``): F_e into the edge
 sums with the nodal volumes (pass A), P per edge (pass B), tet forces from the mean of
 the edges' P (pass C). Element deviatoric strain: nodal volumes (pass A, nodal scheme
 only), then ``tet_force_metric_kernel`` (deviatoric Yeoh + volumetric pressure from
@@ -84,7 +84,7 @@ _VOLUMETRIC = {"nodal": 1, "element": 0}
 _DEVIATORIC = ("edge", "element")
 
 
-def deviatoric_scheme(config, default: str = "edge") -> str:
+def deviatoric_scheme(config, default: str = "element") -> str:
     """The deviatoric scheme of ``config`` (``auto`` -> ``default``), checked."""
     value = getattr(config, "deviatoric", "auto")
     value = default if value == "auto" else value
@@ -123,7 +123,7 @@ class SolverExplicit:
             every force pass, its frequency to ``stable_dt``), or None for no contact.
         substrate: A :class:`warpfinger.substrate.SubstrateStrip` (the same way), or None.
         deviatoric: ``edge`` or ``element``, overriding the config's (default: its
-            ``deviatoric``, ``auto`` meaning edge; see ``warpfinger.smoothing``).
+            ``deviatoric``, ``auto`` meaning element; see ``warpfinger.smoothing``).
     """
 
     dt_refresh_steps: int = 100
