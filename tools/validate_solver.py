@@ -165,6 +165,10 @@ def main(argv=None) -> int:
             if orders:
                 lines.append(f"- Observed order of the error 1 - delta / delta_T, {dev} "
                              "deviatoric, nodal volume: " + ", ".join(orders) + ".")
+        lines.append("- delta_T is not the exact 3D answer: the plain element's three-mesh "
+                     "Richardson limit (1.667 / 1.25 / 1.0 mm, tests/test_solver_explicit.py) is "
+                     "0.983 delta_T (the clamp also holds the root's Poisson contraction), so an "
+                     "error near 0.02 is converged; the edge scheme's stops falling there.")
         write_section("Explicit solver: cantilever against beam theory", "\n".join(lines) + "\n")
 
     if args.finger_mm:
