@@ -432,13 +432,11 @@ def test_coarse_finger_quasi_static_walls_touch_and_hold():
 
 
 @pytest.mark.slow
-def test_coarse_finger_transient_ramp_to_12_kpa():
-    # A 0.12 s ramp to 12 kPa, transient, default damping: checked at 4, 8 and 12 kPa
-    # (measured bending 8, 31 and 80 deg). This one-element-thick mesh stops short of
-    # 16 kPa: the floor of the first gap is a single element across and folds onto the
-    # wall, and the stable step collapses (2.4 us at 12 kPa and falling; the plain
-    # element, stiffer on this mesh, reached 16 kPa at 114 deg). Higher pressures are
-    # checked at the default resolution by tools/validate_contact.py, see VALIDATION.md.
+def test_coarse_finger_transient_ramp_to_16_kpa():
+    # A 0.16 s ramp to 16 kPa, transient, default damping: checked at 4, 10 and 16 kPa.
+    # (This one-element-thick mesh stops short of 19 kPa: the floor of the first gap is a
+    # single element across, and it folds onto the wall. 19 and 30 kPa are checked at the
+    # default resolution by tools/validate_contact.py, see VALIDATION.md.)
     from warpfinger.probes import make_probes
 
     scene, mesh, model, contact = finger()
@@ -447,9 +445,9 @@ def test_coarse_finger_transient_ramp_to_12_kpa():
     a, b, control = model.state(), model.state(), model.control()
     x0 = a.positions()
     angle0 = _bend_angle(probes, x0)
-    ramp = lambda t, ctl: ctl.set_pressure(12e3 * min(1.0, t / 0.12))
+    ramp = lambda t, ctl: ctl.set_pressure(16e3 * min(1.0, t / 0.16))
     t, steps, angles = 0.0, 0, []
-    for p_kpa in (4.0, 8.0, 12.0):
+    for p_kpa in (4.0, 10.0, 16.0):
         a, b, t, steps = solver.advance(a, b, control, p_kpa / 100.0 - t, time=t,
                                         step=steps, on_step=ramp)  # checks inversion
         assert contact.penetration(a) == 0.0
