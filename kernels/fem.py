@@ -123,6 +123,32 @@ def yeoh_shear_tangent(F: wp.mat33, c10: float, c20: float, c30: float) -> float
 # --- Forces ----------------------------------------------------------------------------
 
 
+@wp.func
+def mean_nodal_pressure(node_volume: wp.array(dtype=float),
+                        node_inv_rest_volume: wp.array(dtype=float),
+                        i: int, j: int, k: int, l: int, bulk: float) -> float:
+    """pbar_e = (1/4) sum_{a in e} K (v_a / V_a - 1) [Pa], the nodal scheme's pressure."""
+    return (0.25 * bulk) * ((node_volume[i] * node_inv_rest_volume[i] - 1.0)
+                            + (node_volume[j] * node_inv_rest_volume[j] - 1.0)
+                            + (node_volume[k] * node_inv_rest_volume[k] - 1.0)
+                            + (node_volume[l] * node_inv_rest_volume[l] - 1.0))
+
+
+@wp.func
+def add_tet_forces(f: wp.array(dtype=wp.vec3), i: int, j: int, k: int, l: int,
+                   H: wp.mat33, p_vol: float, e1: wp.vec3, e2: wp.vec3, e3: wp.vec3):
+    """f[j, k, l] += columns of H - p_vol dv_e/dx (dv_e/dx_1 = (e2 x e3) / 6, ...),
+    f[i] -= their sum: node 0 balances the other three exactly."""
+    s = p_vol * (-1.0 / 6.0)
+    f1 = wp.vec3(H[0, 0], H[1, 0], H[2, 0]) + s * wp.cross(e2, e3)
+    f2 = wp.vec3(H[0, 1], H[1, 1], H[2, 1]) + s * wp.cross(e3, e1)
+    f3 = wp.vec3(H[0, 2], H[1, 2], H[2, 2]) + s * wp.cross(e1, e2)
+    wp.atomic_add(f, i, -(f1 + f2 + f3))
+    wp.atomic_add(f, j, f1)
+    wp.atomic_add(f, k, f2)
+    wp.atomic_add(f, l, f3)
+
+
 @wp.kernel
 def tet_volume_scatter_kernel(
     x: wp.array(dtype=wp.vec3),
@@ -194,14 +220,7 @@ def tet_force_kernel(
                         + vol_pressure(node_volume[l] / node_rest_volume[l], bulk))
     else:
         p_vol = vol_pressure(wp.determinant(F), bulk)
-    s = p_vol * (-1.0 / 6.0)
-    f1 = wp.vec3(H[0, 0], H[1, 0], H[2, 0]) + s * wp.cross(e2, e3)
-    f2 = wp.vec3(H[0, 1], H[1, 1], H[2, 1]) + s * wp.cross(e3, e1)
-    f3 = wp.vec3(H[0, 2], H[1, 2], H[2, 2]) + s * wp.cross(e1, e2)
-    wp.atomic_add(f, i, -(f1 + f2 + f3))
-    wp.atomic_add(f, j, f1)
-    wp.atomic_add(f, k, f2)
-    wp.atomic_add(f, l, f3)
+    add_tet_forces(f, i, j, k, l, H, p_vol, e1, e2, e3)
 
 
 TetMetric = wp.types.vector(length=8, dtype=wp.float32)
@@ -281,10 +300,7 @@ def tet_force_metric_kernel(
         cof = w * I1 / (3.0 * J)
     p_vol = float(0.0)
     if volumetric == 1:
-        p_vol = (0.25 * bulk) * ((node_volume[i] * node_inv_rest_volume[i] - 1.0)
-                                 + (node_volume[j] * node_inv_rest_volume[j] - 1.0)
-                                 + (node_volume[k] * node_inv_rest_volume[k] - 1.0)
-                                 + (node_volume[l] * node_inv_rest_volume[l] - 1.0))
+        p_vol = mean_nodal_pressure(node_volume, node_inv_rest_volume, i, j, k, l, bulk)
     else:
         p_vol = vol_pressure(J, bulk)
     s = (cof - p_vol) * (1.0 / 6.0)
@@ -379,20 +395,10 @@ def tet_force_smoothed_kernel(
     H = (-rest_volume[e]) * Pbar * wp.transpose(Dinv)
     p_vol = float(0.0)
     if volumetric == 1:
-        p_vol = (0.25 * bulk) * ((node_volume[i] * node_inv_rest_volume[i] - 1.0)
-                                 + (node_volume[j] * node_inv_rest_volume[j] - 1.0)
-                                 + (node_volume[k] * node_inv_rest_volume[k] - 1.0)
-                                 + (node_volume[l] * node_inv_rest_volume[l] - 1.0))
+        p_vol = mean_nodal_pressure(node_volume, node_inv_rest_volume, i, j, k, l, bulk)
     else:
         p_vol = vol_pressure(wp.determinant(wp.matrix_from_cols(e1, e2, e3) * Dinv), bulk)
-    s = p_vol * (-1.0 / 6.0)
-    f1 = wp.vec3(H[0, 0], H[1, 0], H[2, 0]) + s * wp.cross(e2, e3)
-    f2 = wp.vec3(H[0, 1], H[1, 1], H[2, 1]) + s * wp.cross(e3, e1)
-    f3 = wp.vec3(H[0, 2], H[1, 2], H[2, 2]) + s * wp.cross(e1, e2)
-    wp.atomic_add(f, i, -(f1 + f2 + f3))
-    wp.atomic_add(f, j, f1)
-    wp.atomic_add(f, k, f2)
-    wp.atomic_add(f, l, f3)
+    add_tet_forces(f, i, j, k, l, H, p_vol, e1, e2, e3)
 
 
 @wp.kernel
