@@ -66,16 +66,12 @@ class EdgeDomains:
         return int(self.edges.shape[0])
 
     def average(self, per_tet: np.ndarray) -> np.ndarray:
-        """sum_{e ni k} w_ke per_tet[e] over each edge: (E, ...) -> (D, ...)."""
+        """sum_{e ni k} w_ke per_tet[e] over each edge: (E, ...) -> (D, ...), real."""
         flat = np.asarray(per_tet).reshape(per_tet.shape[0], -1)
         rows = self.tet_edges.ravel()
         vals = (flat[:, None, :] * self.weight[:, :, None]).reshape(-1, flat.shape[1])
-        if np.iscomplexobj(vals):
-            out = np.zeros((self.edge_count, flat.shape[1]), dtype=vals.dtype)
-            np.add.at(out, rows, vals)
-        else:
-            out = np.stack([np.bincount(rows, weights=vals[:, c], minlength=self.edge_count)
-                            for c in range(flat.shape[1])], axis=1)
+        out = np.stack([np.bincount(rows, weights=vals[:, c], minlength=self.edge_count)
+                        for c in range(flat.shape[1])], axis=1)
         return out.reshape((self.edge_count,) + per_tet.shape[1:])
 
     def spread(self, per_edge: np.ndarray) -> np.ndarray:
