@@ -73,8 +73,7 @@ def test_affine_motion_passes_the_patch_test():
     assert np.abs(forces["edge"][interior]).max() <= 240 * U32 * scale
 
 
-@pytest.mark.parametrize("dev", ["edge", "element"])
-def test_free_body_has_six_zero_modes_and_the_edge_scheme_is_softer(dev):
+def test_free_body_has_six_zero_modes_and_the_edge_scheme_is_softer():
     # Reference: a free body has exactly the six rigid-body zero modes; a scheme with
     # fewer strain samples than needed would show more (spurious, hourglass modes). At
     # rest the deviatoric tangent is the convex quadratic form Q of the small-strain
@@ -87,16 +86,17 @@ def test_free_body_has_six_zero_modes_and_the_edge_scheme_is_softer(dev):
         static = SolverStatic(model, scene.solver)
         static.ref.fixed[:] = False
         tangents[scheme] = static.tangent(model.rest_positions_np, 0.0).toarray()
-    K = tangents[dev]
-    assert np.abs(K - K.T).max() <= 1e-12 * np.abs(K).max()
-    lam = np.linalg.eigvalsh(K)
     # The rest shape is stress-free only to float32 rounding (Dm^-1 is stored in float32:
     # F = I + O(u32)), so the rotations carry a geometric stiffness of about
     # 2 mu u32 / (K + 4 mu / 3) of the largest eigenvalue, a few 1e-9 here (measured
     # -3.7e-10); 1e-7 of it separates them from the softest elastic mode (2.4e-4).
-    zero = np.abs(lam) <= 1e-7 * lam.max()
-    assert zero.sum() == 6
-    assert lam[~zero].min() > 1e-5 * lam.max()
+    for K in tangents.values():
+        assert np.abs(K - K.T).max() <= 1e-12 * np.abs(K).max()
+        lam = np.linalg.eigvalsh(K)
+        zero = np.abs(lam) <= 1e-7 * lam.max()
+        assert zero.sum() == 6
+        assert lam[~zero].min() > 1e-5 * lam.max()
+    lam = np.linalg.eigvalsh(tangents["edge"])   # the smaller largest eigenvalue: stricter
     diff = np.linalg.eigvalsh(tangents["element"] - tangents["edge"])
     assert diff.min() >= -1e-7 * lam.max()
     assert diff.max() > 1e-3 * lam.max()  # and strictly softer somewhere

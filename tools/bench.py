@@ -199,7 +199,7 @@ class XPBD:
 
 def contenders(scene, mesh, quick: bool) -> dict:
     out = {"warp": lambda: WarpExplicit(scene, mesh),
-           "warp, element strain": lambda: WarpExplicit(scene, mesh, deviatoric="element"),
+           "warp, edge strain": lambda: WarpExplicit(scene, mesh, deviatoric="edge"),
            "warp, before": lambda: WarpExplicit(scene, mesh, legacy=True),
            "warp + contact": lambda: WarpExplicit(scene, mesh, contact=True),
            "numpy": lambda: NumpyStep(scene, mesh)}
@@ -364,24 +364,24 @@ def markdown(info, rows, batch, studies, args) -> str:
         "",
         f"All at {PRESSURE / 1e3:g} kPa on every cavity, clamp and gravity on, stable step "
         "refreshed every 100 steps. warp: `SolverExplicit.step` (Yeoh, nodal volumetric "
-        "term, edge-smoothed deviatoric strain, three passes); warp, element strain: the "
-        "same with the plain element's deviatoric strain (one fused pass from per-tet rest "
-        "constants); warp, before: the element strain with the force pass of before that "
-        "one (F formed, `pow`); numpy: `warpfinger.reference_numpy.step`, float64; newton: "
+        "term, the element's deviatoric strain: one fused pass from per-tet rest "
+        "constants); warp, edge strain: the same with the opt-in edge-smoothed deviatoric "
+        "strain (three passes); warp, before: the element strain with the force pass of "
+        "before the fused one (F formed, `pow`); numpy: `warpfinger.reference_numpy.step`, float64; newton: "
         "`SolverSemiImplicit` (neo-Hookean, same mu and lambda, no pressure, contact off; its "
         "surface triangles, with zero stiffness, are still evaluated); xpbd: one "
         "`SolverXPBD` substep.",
         ""]
     keys = list(rows[0]["rates"])
     lines.append("| mesh | tets | " + " | ".join(f"{k} [M/s]" for k in keys)
-                 + " | warp / element strain | warp / numpy | warp / newton |")
+                 + " | warp / before | warp / numpy | warp / newton |")
     lines.append("|---|---|" + "---|" * (len(keys) + 3))
     for r in rows:
         rt = r["rates"]
         ratio = (lambda k: f"{rt['warp'] / rt[k]:.2f}" if k in rt else "n/a")
         lines.append(f"| {r['label']} | {r['tets']:,} | "
                      + " | ".join(f"{rt[k] / 1e6:.3g}" for k in keys)
-                     + f" | {ratio('warp, element strain')} | {ratio('numpy')} | "
+                     + f" | {ratio('warp, before')} | {ratio('numpy')} | "
                      f"{ratio('newton semi-implicit')} |")
     if "xpbd substep" in keys:
         dts = [f"{r['label']}: xpbd {r['dt']['xpbd substep'] * 1e6:.3g} us, explicit "

@@ -84,10 +84,10 @@ _VOLUMETRIC = {"nodal": 1, "element": 0}
 _DEVIATORIC = ("edge", "element")
 
 
-def deviatoric_scheme(config, default: str = "element") -> str:
-    """The deviatoric scheme of ``config`` (``auto`` -> ``default``), checked."""
+def deviatoric_scheme(config) -> str:
+    """The deviatoric scheme of ``config`` (``auto`` -> ``element``), checked."""
     value = getattr(config, "deviatoric", "auto")
-    value = default if value == "auto" else value
+    value = "element" if value == "auto" else value
     if value not in _DEVIATORIC:
         raise ValueError(f"deviatoric = {value!r}: must be 'edge', 'element' or 'auto'")
     return value

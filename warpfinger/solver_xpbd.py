@@ -179,7 +179,7 @@ class SolverXPBD:
         self.volumetric = getattr(config, "volumetric", "nodal")
         if self.volumetric not in _VOLUMETRIC:
             raise ValueError(f"volumetric = {self.volumetric!r}: must be 'nodal' or 'element'")
-        if deviatoric_scheme(config, default="element") != "element":
+        if deviatoric_scheme(config) != "element":
             raise ValueError("deviatoric = 'edge' is not available with XPBD (its constraints "
                              "are per element); use 'element' or 'auto'")
         self.cfl_safety = float(getattr(config, "cfl_safety", 0.5))
