@@ -301,3 +301,29 @@ def test_a_frame_past_a_limit_point_is_relaxed(tmp_path, monkeypatch):
     # Both frames after the first were relaxed by damped dynamics instead, and say so.
     assert entry["complete"] and entry["frames_relaxed_past_limit"] == 2
     assert entry["equilibrium"] == "newton"  # the settle
+
+
+def test_pseudo_transient_continuation_reaches_newtons_equilibrium():
+    # Newton allowed no iterations fails every increment, so the solve turns to the
+    # pseudo-transient continuation from the settled state under the full 4 kPa: it must
+    # find the equilibrium that Newton reaches along the load path.
+    scene, mesh, model = coarse_finger()
+    probes = make_probes(scene, mesh)
+    newton, fallback = SolverStatic(model, scene.solver), SolverStatic(model, scene.solver)
+    fallback.max_iterations = 0
+    a, control, previous = model.state(), model.control(), model.control()
+    assert newton.solve(a, control, tol=1e-8).converged
+    tip0 = probes.read(a.positions())[0]
+    b = model.state()
+    b.assign(a)
+    control.set_pressure(4.0e3)
+    assert newton.solve(a, control, tol=1e-8, previous=previous).converged
+    result = fallback.solve(b, control, tol=1e-8, previous=previous)
+    assert result.converged and fallback.continuations == 1 and newton.continuations == 0
+    ua, ub = (probes.read(s.positions())[0] - tip0 for s in (a, b))
+    # Reference: one stable equilibrium of one discrete model, both at a residual of 1e-8
+    # of the largest nodal load; the tip's error is that residual over the finger's
+    # bending stiffness, amplified at most by the ratio of the largest nodal load to the
+    # typical one (about 10 here): 1e-6 of 11 mm of tip travel is far above it.
+    assert np.linalg.norm(ua - ub) <= 1e-6 * np.linalg.norm(ua)
+    assert ua[2] < -5e-3

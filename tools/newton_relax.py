@@ -12,9 +12,9 @@ class NewtonAsRelax:
     """``relax(state, control, tol)`` by Newton along the load path of successive calls.
 
     Each call solves from the loads of the previous call (none for the first, the settle
-    from the rest shape); where Newton cannot follow the path (``NewtonFailure``, a limit
-    point) the level is relaxed by ``explicit`` from the last equilibrium reached, as
-    ``simulate`` does. The result has ``steps`` (Newton iterations, or a text naming the
+    from the rest shape); past a limit point Newton's pseudo-transient continuation
+    carries on (the steps then say so), and where that fails too (``NewtonFailure``) the
+    level is relaxed by ``explicit`` from the last iterate, as ``simulate`` does. The result has ``steps`` (Newton iterations, or a text naming the
     relaxation's steps), ``converged``, ``residual`` and ``motion``.
     """
 
@@ -25,8 +25,11 @@ class NewtonAsRelax:
 
     def relax(self, state, control, tol, max_steps=None):
         try:
+            before = self.static.continuations
             r = self.static.solve(state, control, tol=tol, previous=self.previous)
-            r = SimpleNamespace(steps=r.iterations, converged=r.converged,
+            steps = r.iterations if self.static.continuations == before else (
+                f"{r.iterations:,}, past a limit point")
+            r = SimpleNamespace(steps=steps, converged=r.converged,
                                 residual=r.residual, motion=0.0)
         except NewtonFailure as exc:
             print(f"  {exc}; relaxing from there", file=sys.stderr, flush=True)

@@ -217,7 +217,10 @@ def load_sweep(path: Path, layers: int) -> dict:
             "surface_vertices": contact.vertex_count, "rows": rows,
             "thickness_mm": contact.thickness * 1e3, "area_stiffness": contact.area_stiffness,
             "wall_s": sum(r.get("wall_s", 0.0) for r in rows), "partial": True,
-            "command": data.get("command", "")}
+            "command": data.get("command", ""),
+            # Logs written before the method was stored: the tool's default then, Newton.
+            "equilibrium": data.get("equilibrium", "relax" if "--equilibrium relax" in
+                                    data.get("command", "") else "newton")}
 
 
 def save_case(path: Path, case: dict, states: list) -> None:
@@ -380,8 +383,8 @@ def main(argv=None) -> int:
     def log(item):
         if args.json:
             progress.append(item)
-            args.json.write_text(json.dumps({"progress": progress, "command": command},
-                                            indent=1))
+            args.json.write_text(json.dumps({"progress": progress, "command": command,
+                                             "equilibrium": args.equilibrium}, indent=1))
 
     if args.case_only:
         case, states = case_19kpa(args.finger_mm[0], args.layers, args.case_dir)

@@ -207,6 +207,8 @@ def main(argv=None) -> int:
                 lines.append(f"- Largest relative change of the tip dz between the two sizes "
                              f"below touch: {100 * worst:.2f} %.")
         title = "Explicit solver: finger tip against pressure, contact off"
+        if args.finger_layers != 2:  # the default meshes' sections stay as they are
+            title += f", {args.finger_layers} elements through the walls"
         write_section(title + ("" if dev == "element" else ", edge-smoothed deviatoric strain"),
                       "\n".join(lines) + "\n")
     return 0

@@ -39,8 +39,12 @@ the previous loads) on top, so that lambda = 0 is solved by the start; without
 halve when Newton fails (line search exhausted, an element would invert, no descent
 direction, or no convergence in ``max_iterations``) and double after a quick success.
 Where they fall below ``min_increment`` (at a limit point of the path, where a chamber
-snaps through, or where the set of touching pairs keeps changing within a step)
-:class:`NewtonFailure` is raised with the last equilibrium reached in place.
+wall snaps through, or where the set of touching pairs keeps changing within a step) the
+solve turns to pseudo-transient continuation under the full load from the last
+equilibrium reached (``_pseudo_transient``: Newton steps on Pi + (mu / 2) |x - x_k|_M^2,
+mu driven to zero as the residual falls), which descends to a stable equilibrium past the
+limit point, as the real finger's walls snap dynamically; :class:`NewtonFailure` is
+raised, with the last iterate in place, only if that does not converge either.
 
 Convergence: max over free components of |r| below ``tol`` times the reference force
 (the larger of the largest external nodal load and the largest initial out-of-balance
@@ -206,7 +210,13 @@ class SolverStatic:
     max_iterations: int = 30
     """Newton iterations per homotopy increment before the increment is halved."""
     min_increment: float = 1.0 / 256.0
-    """Smallest homotopy increment before the solve gives up."""
+    """Smallest homotopy increment before the solve turns to pseudo-transient continuation
+    (:meth:`_pseudo_transient`)."""
+    pseudo_transient_iterations: int = 400
+    """Iterations of the pseudo-transient continuation before the solve gives up."""
+    pseudo_transient_shift: float = 1.0e4
+    """Initial mu [1/s^2] of the continuation: a pseudo-time step of 10 ms, about the
+    period of the default finger's first bending mode over 25."""
 
 
     def __init__(self, model: Model, config=None, *, contact=None, substrate=None):
@@ -228,6 +238,8 @@ class SolverStatic:
         self._shape = (3 * n, 3 * n)
         self._pair_cache = None
         self._scratch = model.state() if contact is not None else None
+        self.continuations = 0
+        """Solves that passed a limit point by pseudo-transient continuation."""
 
     # --- residual and tangent ----------------------------------------------------------
 
@@ -609,17 +621,98 @@ class SolverStatic:
             else:
                 dlam *= 0.5
                 if dlam < self.min_increment:
-                    self._store(state, x)
-                    raise NewtonFailure(
-                        f"static solve: Newton failed at load fraction {lam:.4g} (increment "
-                        f"below {self.min_increment:.3g}). Hint: the equilibrium may be "
-                        "unstable (snap-through); run the case transient, or relax it by "
-                        "damped dynamics (solver.equilibrium = \"relax\")",
-                        step=iterations, time=0.0)
+                    # A limit point of the load path (or a contact set that will not
+                    # settle): descend to a stable equilibrium under the full load.
+                    y, its, ok = self._pseudo_transient(x, (pressure, f_const), tol, f_ref,
+                                                        res, walls, on_iteration, iterations)
+                    iterations += its
+                    if not ok:
+                        self._store(state, y)
+                        raise NewtonFailure(
+                            f"static solve: Newton failed at load fraction {lam:.4g} "
+                            f"(increment below {self.min_increment:.3g}), and "
+                            f"{its} pseudo-transient iterations from there did not converge. "
+                            "Hint: run the case transient, or relax it by damped dynamics "
+                            "(solver.equilibrium = \"relax\")", step=iterations, time=0.0)
+                    x, lam, increments = y, 1.0, increments + 1
+                    self.continuations += 1
+                    break
         residual = measure(res(x))
         self._store(state, x)
         return StaticResult(iterations, residual, residual <= tol or at_floor, f_ref,
                             increments, walls)
+
+    def _pseudo_transient(self, x, loads, tol, f_ref, res, walls, on_iteration, done):
+        """Pseudo-transient continuation under ``loads`` from ``x``: (x, iterations, ok).
+
+        Each iterate minimises Pi(y) + (mu / 2) |y - x_k|_M^2 by one Newton step
+        (K + mu M) d = r with the same backtracking, contact step limit and inversion
+        check as Newton: an implicit-Euler step in pseudo-time of length mu^-1/2 with the
+        velocity dropped, well posed where K is not (past a limit point, where a wall
+        snaps through). mu follows the progress (switched evolution relaxation: times
+        |r_k| / |r_k-1| after a full step, but at least halved, times 4 after a shortened
+        one), so the iteration
+        becomes Newton's near the new equilibrium (Kelley & Keyes 1998, SIAM J. Numer.
+        Anal. 35:508). Only stable equilibria (local minima of Pi) are reached.
+        """
+        free = self.free
+        m_free = np.repeat(self.mass, 3)[free]
+        pressure, f_const = loads
+        y = x.copy()
+
+        def merit(z):
+            t0 = time.perf_counter()
+            out = self.energy(z, pressure, f_const)
+            walls["residual"] += time.perf_counter() - t0
+            return out
+
+        def norm(r):
+            return float(np.max(np.abs(r), initial=0.0)) / f_ref
+
+        r, pi = res(y, loads), merit(y)
+        mu = self.pseudo_transient_shift
+        for its in range(1, self.pseudo_transient_iterations + 1):
+            t0 = time.perf_counter()
+            K, B = self.tangent_parts(y, pressure)
+            K = K.tocsr()[free][:, free] + sp.diags(mu * m_free)
+            B = None if B is None else B[:, free]
+            walls["assembly"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
+            rf = r.ravel()[free]
+            d = self._descent(K, B, rf)
+            walls["solve"] += time.perf_counter() - t0
+            if d is None:
+                mu *= 10.0
+                continue
+            step = np.zeros(y.size)
+            step[free] = d
+            step = step.reshape(y.shape)
+            slope = float(np.dot(rf, d))
+            alpha, accepted = self._contact_step_limit(y, step), False
+            while alpha >= 2.0 ** -12:
+                trial = y + alpha * step
+                if self._min_volume_ratio(trial)[0] > 0.0:
+                    pi_trial = merit(trial)
+                    if np.isfinite(pi_trial) and (
+                            pi_trial <= pi - 1e-4 * alpha * slope
+                            or slope <= 1e-13 * max(abs(pi), abs(pi_trial))):
+                        accepted = True
+                        break
+                alpha *= 0.5
+            if not accepted:
+                mu *= 10.0
+                continue
+            before = norm(r)
+            y, pi = trial, pi_trial
+            r = res(y, loads)
+            after = norm(r)
+            if on_iteration is not None:
+                on_iteration({"iteration": done + its, "lambda": 1.0, "residual": after,
+                              "step": alpha, "shift": mu})
+            if after <= tol:
+                return y, its, True
+            mu = mu * min(max(after / before, 0.1), 0.5) if alpha == 1.0 else 4.0 * mu
+        return y, self.pseudo_transient_iterations, False
 
     def _descent(self, K, B, r):
         """Newton step (K + B^T D B) d = r, or with mu diag added (mu up 10x from 1e-4)
