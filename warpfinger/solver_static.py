@@ -209,9 +209,11 @@ class SolverStatic:
 
     max_iterations: int = 30
     """Newton iterations per homotopy increment before the increment is halved."""
-    min_increment: float = 1.0 / 256.0
+    min_increment: float = 1.0 / 32.0
     """Smallest homotopy increment before the solve turns to pseudo-transient continuation
-    (:meth:`_pseudo_transient`)."""
+    (:meth:`_pseudo_transient`). Near a limit point every halving costs up to
+    ``max_iterations`` failed iterations (measured: 249 iterations down to 1/256 at the
+    6 mm finger's 10 -> 12 kPa step), and smaller increments do not get past it."""
     pseudo_transient_iterations: int = 400
     """Iterations of the pseudo-transient continuation before the solve gives up."""
     pseudo_transient_shift: float = 1.0e4
@@ -512,8 +514,9 @@ class SolverStatic:
                 every accepted Newton step.
 
         Raises:
-            NewtonFailure: if the increment falls below ``min_increment`` (the last
-                accepted state, an equilibrium part of the way, is left in ``state``).
+            NewtonFailure: if the increment falls below ``min_increment`` and the
+                pseudo-transient continuation from there does not converge either (its
+                last iterate is left in ``state``).
             SimulationError: if an element of the start is inverted.
         """
         ref = self.ref
