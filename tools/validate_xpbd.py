@@ -122,6 +122,8 @@ def main(argv=None) -> int:
     p.add_argument("--cantilever-layers", type=int, default=2)
     p.add_argument("--part", choices=("finger", "cantilever", "both"), default="both")
     p.add_argument("--no-md", action="store_true", help="print only")
+    p.add_argument("--section", default="XPBD solver: finger tip against the explicit solver",
+                   help="VALIDATION.md section of the finger part")
     args = p.parse_args(argv)
     import warp as wp
 
@@ -210,7 +212,7 @@ def main(argv=None) -> int:
     body = "\n".join(lines) + "\n"
     print(body)
     if not args.no_md:
-        write_section("XPBD solver: finger tip against the explicit solver", body)
+        write_section(args.section, body)
     return 0
 
 

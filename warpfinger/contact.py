@@ -157,8 +157,10 @@ class ContactPenalty:
                           self._k, self.thickness],
                   outputs=[state.particle_f if f is None else f], device=self.model.device)
 
-    def pairs(self, state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The vertex-triangle pairs closer than the thickness at ``state``.
+    def pairs(self, state, reach: float | None = None) -> tuple[np.ndarray, np.ndarray,
+                                                                np.ndarray]:
+        """The vertex-triangle pairs closer than the thickness (or ``reach`` [m], at most
+        the thickness plus half the Verlet skin) at ``state``.
 
         Returns:
             (vertex_node (P,), triangle_nodes (P, 3), weights (P, 3), stiffness (P,)):
@@ -172,7 +174,8 @@ class ContactPenalty:
         face, weights = self._buffer("pair_face", wp.int32), self._buffer("pair_w", wp.vec3)
         wp.launch(kc.contact_pair_kernel, dim=self.vertex_count,
                   inputs=[self._points, self._tris, self._candidates, self._count,
-                          self.thickness], outputs=[face, weights], device=self.model.device)
+                          self.thickness if reach is None else float(reach)],
+                  outputs=[face, weights], device=self.model.device)
         face = face.numpy()
         active = np.flatnonzero(face >= 0)
         tri = self.surface_nodes[self.surface_tris[face[active]]]

@@ -239,6 +239,7 @@ class SolverStatic:
         self._node_stiffness = ref.bulk / ref.node_rest_volume           # d^2 E / d v_a^2
         self._shape = (3 * n, 3 * n)
         self._pair_cache = None
+        self._surface_index = None  # model node -> surface vertex, for the contact pairs
         self._scratch = model.state() if contact is not None else None
         self.continuations = 0
         """Solves that passed a limit point by pseudo-transient continuation."""
@@ -414,9 +415,33 @@ class SolverStatic:
         if self._pair_cache is not None and self._pair_cache[0] == key:
             return self._pair_cache[1]
         self._scratch.set_positions(x)
-        s, tri, _, k = self.contact.pairs(self._scratch)
-        # The pair (vertex, nearest triangle) from the device; its closest point again in
-        # float64, so that the force is the exact gradient of the energy for that pair.
+        c = self.contact
+        # Vertices a little beyond the thickness too: whether a vertex touches is decided
+        # in float64 below (a float32 test at the skin's edge flipped pairs in and out).
+        s, tri, _, k = c.pairs(self._scratch, reach=c.thickness * (1.0 + 1e-3))
+        # The touching vertices from the device; their nearest candidate triangle chosen
+        # again in float64, and its closest point, so that the energy is the float64 minimum
+        # over the candidates (continuous where the nearest triangle changes: a float32
+        # choice between two nearly equidistant triangles left jumps of about 1e-8 J, far
+        # above what a converging Newton step decreases, and stalled the line search) and
+        # the force its exact gradient.
+        if len(s):
+            if self._surface_index is None:
+                self._surface_index = np.full(self.ref.node_count, -1, dtype=np.int64)
+                self._surface_index[c.surface_nodes] = np.arange(c.vertex_count)
+            where = self._surface_index[s]
+            cand = c._candidates.numpy()[where]                       # (P, width) tris
+            count = c._count.numpy()[where]
+            valid = np.arange(cand.shape[1])[None, :] < count[:, None]
+            pair, col = np.nonzero(valid)
+            ctri = c.surface_nodes[c.surface_tris[cand[pair, col]]].astype(np.int64)
+            cw = closest_weights(x[s[pair]], x[ctri[:, 0]], x[ctri[:, 1]], x[ctri[:, 2]])
+            cd = np.linalg.norm(x[s[pair]] - np.einsum("pi,pij->pj", cw, x[ctri]), axis=1)
+            dist = np.full(valid.shape, np.inf)
+            dist[pair, col] = cd
+            best = np.argmin(dist, axis=1)
+            cand_best = cand[np.arange(len(s)), best]
+            tri = c.surface_nodes[c.surface_tris[cand_best]].astype(np.int64)
         w = closest_weights(x[s], x[tri[:, 0]], x[tri[:, 1]], x[tri[:, 2]])
         diff = x[s] - np.einsum("pi,pij->pj", w, x[tri])
         d = np.linalg.norm(diff, axis=1)
