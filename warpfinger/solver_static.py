@@ -612,21 +612,10 @@ class SolverStatic:
                 step[free] = d
                 step = step.reshape(x.shape)
                 slope = float(np.dot(r.ravel()[free], d))      # -dPi/dalpha at alpha = 0
-                alpha, accepted = self._contact_step_limit(y, step), False
-                while alpha >= 2.0 ** -12:
-                    trial = y + alpha * step
-                    if self._min_volume_ratio(trial)[0] > 0.0:
-                        pi_trial = merit(trial)
-                        # Armijo on the energy; below its float64 resolution the decrease
-                        # cannot be seen, and the full Newton step is taken.
-                        if np.isfinite(pi_trial) and (
-                                pi_trial <= pi - 1e-4 * alpha * slope
-                                or slope <= 1e-13 * max(abs(pi), abs(pi_trial))):
-                            accepted = True
-                            break
-                    alpha *= 0.5
-                if not accepted:
+                found = self._line_search(y, step, slope, pi, merit)
+                if found is None:
                     break
+                alpha, trial, pi_trial = found
                 y, pi = trial, pi_trial
                 r = res(y, loads) - shift
                 true_residual = measure(r + shift)
@@ -669,6 +658,23 @@ class SolverStatic:
         self._store(state, x)
         return StaticResult(iterations, residual, residual <= tol or at_floor, f_ref,
                             increments, walls)
+
+    def _line_search(self, y, step, slope, pi, merit):
+        """Backtracking from the contact step limit: (alpha, y + alpha step, merit there)
+        for the first alpha that keeps every element positive and decreases ``merit``
+        enough (Armijo; below the merit's float64 resolution the decrease cannot be seen,
+        and the step is taken), or None below alpha = 2^-12."""
+        alpha = self._contact_step_limit(y, step)
+        while alpha >= 2.0 ** -12:
+            trial = y + alpha * step
+            if self._min_volume_ratio(trial)[0] > 0.0:
+                pi_trial = merit(trial)
+                if np.isfinite(pi_trial) and (
+                        pi_trial <= pi - 1e-4 * alpha * slope
+                        or slope <= 1e-13 * max(abs(pi), abs(pi_trial))):
+                    return alpha, trial, pi_trial
+            alpha *= 0.5
+        return None
 
     def _pseudo_transient(self, x, loads, tol, f_ref, res, walls, on_iteration, done):
         """Pseudo-transient continuation under ``loads`` from ``x``: (x, iterations, ok).
@@ -716,20 +722,11 @@ class SolverStatic:
             step[free] = d
             step = step.reshape(y.shape)
             slope = float(np.dot(rf, d))
-            alpha, accepted = self._contact_step_limit(y, step), False
-            while alpha >= 2.0 ** -12:
-                trial = y + alpha * step
-                if self._min_volume_ratio(trial)[0] > 0.0:
-                    pi_trial = merit(trial)
-                    if np.isfinite(pi_trial) and (
-                            pi_trial <= pi - 1e-4 * alpha * slope
-                            or slope <= 1e-13 * max(abs(pi), abs(pi_trial))):
-                        accepted = True
-                        break
-                alpha *= 0.5
-            if not accepted:
+            found = self._line_search(y, step, slope, pi, merit)
+            if found is None:
                 mu *= 10.0
                 continue
+            alpha, trial, pi_trial = found
             before = norm(r)
             y, pi = trial, pi_trial
             r = res(y, loads)
