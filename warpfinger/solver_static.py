@@ -687,7 +687,12 @@ class SolverStatic:
         |r_k| / |r_k-1| after a full step, but at least halved, times 4 after a shortened
         one), so the iteration
         becomes Newton's near the new equilibrium (Kelley & Keyes 1998, SIAM J. Numer.
-        Anal. 35:508). Only stable equilibria (local minima of Pi) are reached.
+        Anal. 35:508). Where the energy's backtracking finds no decrease (near convergence
+        the decrease of a step falls below the float64 resolution of Pi; touching pairs
+        that come and go put kinks in it) the step is taken if it lowers max |r|: without
+        this the iteration stalled just above its tolerance on the 8 mm finger at 12 kPa,
+        mu driven up by every failed search. It descends to stable equilibria (local
+        minima of Pi).
         """
         free = self.free
         m_free = np.repeat(self.mass, 3)[free]
@@ -724,8 +729,17 @@ class SolverStatic:
             slope = float(np.dot(rf, d))
             found = self._line_search(y, step, slope, pi, merit)
             if found is None:
-                mu *= 10.0
-                continue
+                # The energy cannot tell (its change below its float64 resolution near
+                # convergence, or a kink where pairs start or stop touching): take the step
+                # if the residual falls, else shorten the pseudo-time step.
+                limit = self._contact_step_limit(y, step)
+                trial = y + limit * step
+                if (self._min_volume_ratio(trial)[0] > 0.0
+                        and norm(res(trial, loads)) < norm(r)):
+                    found = (limit, trial, merit(trial))
+                else:
+                    mu *= 10.0
+                    continue
             alpha, trial, pi_trial = found
             before = norm(r)
             y, pi = trial, pi_trial
