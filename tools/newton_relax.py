@@ -14,7 +14,8 @@ class NewtonAsRelax:
     Each call solves from the loads of the previous call (none for the first, the settle
     from the rest shape); past a limit point Newton's pseudo-transient continuation
     carries on (the steps then say so), and where that fails too (``NewtonFailure``) the
-    level is relaxed by ``explicit`` from the last iterate, as ``simulate`` does. The result has ``steps`` (Newton iterations, or a text naming the
+    level is relaxed by ``explicit`` from the last iterate, as ``simulate`` does. The
+    result has ``steps`` (Newton iterations, or a text naming the
     relaxation's steps), ``converged``, ``residual`` and ``motion``.
     """
 

@@ -157,8 +157,8 @@ class ContactPenalty:
                           self._k, self.thickness],
                   outputs=[state.particle_f if f is None else f], device=self.model.device)
 
-    def pairs(self, state, reach: float | None = None) -> tuple[np.ndarray, np.ndarray,
-                                                                np.ndarray]:
+    def pairs(self, state, reach: float | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The vertex-triangle pairs closer than the thickness (or ``reach`` [m], at most
         the thickness plus half the Verlet skin) at ``state``.
 
