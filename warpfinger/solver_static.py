@@ -212,8 +212,7 @@ class SolverStatic:
     min_increment: float = 1.0 / 32.0
     """Smallest homotopy increment before the solve turns to pseudo-transient continuation
     (:meth:`_pseudo_transient`). Near a limit point every halving costs up to
-    ``max_iterations`` failed iterations (measured: 249 iterations down to 1/256 at the
-    6 mm finger's 10 -> 12 kPa step), and smaller increments do not get past it."""
+    ``max_iterations`` failed iterations, and smaller increments do not get past it."""
     pseudo_transient_iterations: int = 400
     """Iterations of the pseudo-transient continuation before the solve gives up."""
     pseudo_transient_shift: float = 1.0e4
@@ -422,9 +421,9 @@ class SolverStatic:
         # The touching vertices from the device; their nearest candidate triangle chosen
         # again in float64, and its closest point, so that the energy is the float64 minimum
         # over the candidates (continuous where the nearest triangle changes: a float32
-        # choice between two nearly equidistant triangles left jumps of about 1e-8 J, far
-        # above what a converging Newton step decreases, and stalled the line search) and
-        # the force its exact gradient.
+        # choice between two nearly equidistant triangles left jumps in it far above what a
+        # converging Newton step decreases, and stalled the line search) and the force its
+        # exact gradient.
         if len(s):
             if self._surface_index is None:
                 self._surface_index = np.full(self.ref.node_count, -1, dtype=np.int64)
