@@ -327,3 +327,35 @@ def test_pseudo_transient_continuation_reaches_newtons_equilibrium():
     # typical one (about 10 here): 1e-6 of 11 mm of tip travel is far above it.
     assert np.linalg.norm(ua - ub) <= 1e-6 * np.linalg.norm(ua)
     assert ua[2] < -5e-3
+
+
+def test_contact_pairs_are_the_float64_nearest_admissible_triangles():
+    from tests.test_contact import moved, point_triangle_distance, two_blocks
+
+    scene, mesh, model, n_a = two_blocks(1.0e-3)
+    contact = ContactPenalty(model)
+    static = SolverStatic(model, scene.solver, contact=contact)
+    x = moved(model, n_a, 1.1e-3).positions()  # B's bottom 0.1 mm into the 0.2 mm skin
+    x[n_a:, 0] += 0.37e-3  # B's vertices over the middle of A's triangles and edges
+    s, tri, w, k, gap, n = static._contact_pairs(x)
+    X = model.rest_positions_np
+    nodes, tris = contact.surface_nodes, contact.surface_nodes[contact.surface_tris]
+    # Reference: the exact distance to every triangle that may interact with the vertex
+    # (rest distance at least the exclusion), by the independent plane-or-edge formula.
+    nearest = {}
+    for v in nodes:
+        best = np.inf
+        for t in tris:
+            if v in t or point_triangle_distance(X[v], *X[t]) < contact.exclusion:
+                continue
+            best = min(best, point_triangle_distance(x[v], *x[t]))
+        nearest[int(v)] = best
+    touching = {v for v, d in nearest.items() if d < contact.thickness}
+    # Every vertex that touches is found (the device's float32 test alone, at the skin's
+    # edge, could drop one) ...
+    assert len(touching) >= 16 and touching <= set(s.tolist())
+    # ... and each pair's gap is thickness - (the minimum distance), so that the contact
+    # energy is continuous where the nearest triangle changes: float64 on mm coordinates,
+    # exact to about 1e3 ulp of 3 mm, 4e-16 m; 1e-15 m allows it.
+    expected = np.array([max(contact.thickness - nearest[int(v)], 0.0) for v in s])
+    assert np.allclose(gap, expected, rtol=0.0, atol=1e-15)
