@@ -726,23 +726,23 @@ class SolverStatic:
             step[free] = d
             step = step.reshape(y.shape)
             slope = float(np.dot(rf, d))
-            found = self._line_search(y, step, slope, pi, merit)
+            found, r_trial = self._line_search(y, step, slope, pi, merit), None
             if found is None:
                 # The energy cannot tell (its change below its float64 resolution near
                 # convergence, or a kink where pairs start or stop touching): take the step
                 # if the residual falls, else shorten the pseudo-time step.
                 limit = self._contact_step_limit(y, step)
                 trial = y + limit * step
-                if (self._min_volume_ratio(trial)[0] > 0.0
-                        and norm(res(trial, loads)) < norm(r)):
-                    found = (limit, trial, merit(trial))
-                else:
+                if self._min_volume_ratio(trial)[0] > 0.0:
+                    r_trial = res(trial, loads)
+                if r_trial is None or not norm(r_trial) < norm(r):
                     mu *= 10.0
                     continue
+                found = (limit, trial, merit(trial))
             alpha, trial, pi_trial = found
             before = norm(r)
             y, pi = trial, pi_trial
-            r = res(y, loads)
+            r = res(y, loads) if r_trial is None else r_trial
             after = norm(r)
             if on_iteration is not None:
                 on_iteration({"iteration": done + its, "lambda": 1.0, "residual": after,
