@@ -25,7 +25,7 @@ from warpfinger.mesher import build_mesh
 from warpfinger.model import DOF_ALL, build_model
 from warpfinger.scene import load_scene
 from warpfinger.smoothing import edge_domains
-from warpfinger.solver_explicit import SimulationError, SolverExplicit
+from warpfinger.solver_explicit import DEFAULT_CFL, SimulationError, SolverExplicit
 from warpfinger.solver_static import SolverStatic
 
 wp.init()
@@ -246,9 +246,12 @@ def test_uniaxial_tension_matches_compressible_closed_form(volumetric):
 def test_symplectic_euler_is_stable_below_two_over_omega_max_only():
     scene, mesh, model, solver = box(20, 5, 5, 2.5, 2, NO_GRAVITY)
     omega = lowest_and_highest_omega(model, solver)
-    # CFL estimate vs the exact limit: measured 2 / omega_max = 0.89 - 1.17 min l/c on
-    # the project's meshes; with cfl_safety = 0.5 the step is at most 0.57 of the limit.
-    assert solver.stable_dt(model.state()) <= 0.6 * 2.0 / omega
+    # CFL estimate vs the exact limit: measured 2 / omega_max >= 1.08 min l/c with the
+    # nodal volume on the project's meshes (VALIDATION.md, "Explicit solver: time step
+    # against the stability limit"); the default safety 0.75 then takes at most
+    # 0.75 / 1.08 = 0.69 of the limit.
+    assert solver.cfl_safety == DEFAULT_CFL["nodal"] == 0.75
+    assert solver.stable_dt(model.state()) <= 0.75 / 1.08 * 2.0 / omega
     rng = np.random.default_rng(6)
 
     def amplitude_after(dt, steps=100):
@@ -366,11 +369,9 @@ def test_clamped_nodes_never_move():
     model = build_model(scene, build_mesh(scene, max_size=6e-3))
     solver = SolverExplicit(model, scene.solver)
     a, b, control = model.state(), model.state(), model.control()
-    control.set_pressure(19e3)
-    dt = solver.stable_dt(a)
-    for _ in range(100):
-        solver.step(a, b, control, dt)
-        a, b = b, a
+    control.set_pressure(19e3)   # at once: the walls stretch fast, dt follows (advance)
+    a, b, _, steps = solver.advance(a, b, control, 1e-3)
+    assert steps > 100
     fixed = model.fixed_mask_np == DOF_ALL
     assert fixed.sum() == len(model.mesh.fixed_nodes) > 0
     # Reference: x = X and v = 0 on clamped nodes, bit for bit.
@@ -379,20 +380,43 @@ def test_clamped_nodes_never_move():
     assert np.max(np.abs(a.positions() - model.rest_positions_np)) > 1e-4  # the rest moved
 
 
+def test_advance_refreshes_the_step_faster_while_a_sudden_load_deforms_the_body():
+    scene = load_scene("pneunet")
+    model = build_model(scene, build_mesh(scene, max_size=6e-3))
+
+    def shock(solver):
+        a, b, control = model.state(), model.state(), model.control()
+        control.set_pressure(19e3)   # at once, from rest
+        a, b, _, steps = solver.advance(a, b, control, 2e-3)
+        return a, steps
+
+    # The stable-step estimate of the coarse finger falls 7 % in the first 10 steps of this
+    # load and about 3 times within 100: refreshed only every 100 steps, the step taken
+    # near the end of the first interval is above the limit and the run blows up ...
+    fixed = SolverExplicit(model, scene.solver)
+    fixed.dt_refresh_min_steps = fixed.dt_refresh_steps
+    with pytest.raises(SimulationError, match="non-finite|inverted|speed"):
+        shock(fixed)
+    # ... while the adaptive interval (halved while the estimate falls by more than 5 %
+    # per interval, from 10 steps at the start) keeps it below the limit.
+    adaptive = SolverExplicit(model, scene.solver)
+    a, steps = shock(adaptive)
+    assert np.isfinite(a.positions()).all() and steps > 200
+    assert adaptive._refresh_interval >= adaptive.dt_refresh_min_steps
+
+
 def test_same_scene_twice_gives_bit_identical_positions():
     def run():
         scene = load_scene("pneunet")
         model = build_model(scene, build_mesh(scene, max_size=6e-3))
         solver = SolverExplicit(model, scene.solver)
         a, b, control = model.state(), model.state(), model.control()
-        dt = solver.stable_dt(a)
-        for n in range(60):
-            control.set_pressure(19e3 * n / 60)
-            solver.step(a, b, control, dt)
-            a, b = b, a
+        a, b, _, _ = solver.advance(a, b, control, 1e-3,
+                                    on_step=lambda t, c: c.set_pressure(19e3 * t / 1e-3))
         return a.particle_q.numpy().copy(), a.particle_q_lo.numpy().copy()
 
     (q1, lo1), (q2, lo2) = run(), run()
+    assert np.isfinite(q1).all()
     # CPU kernels run serially, so every atomic sum happens in the same order.
     assert q1.tobytes() == q2.tobytes() and lo1.tobytes() == lo2.tobytes()
 

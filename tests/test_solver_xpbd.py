@@ -29,7 +29,7 @@ class Config:
     """A SolverConfig stand-in with the XPBD keys (the solver reads attributes)."""
 
     def __init__(self, iterations=8, volumetric="nodal", substeps=0, damping=0.0, cfl=0.5):
-        self.volumetric, self.cfl_safety, self.damping = volumetric, cfl, damping
+        self.volumetric, self.xpbd_cfl, self.damping = volumetric, cfl, damping
         self.xpbd_iterations, self.xpbd_substeps = iterations, substeps
 
 

@@ -43,7 +43,7 @@ def write_section(name: str, body: str) -> None:
 
 class _Config:
     def __init__(self, base, iterations, substeps):
-        for name in ("volumetric", "cfl_safety", "damping"):
+        for name in ("volumetric", "xpbd_cfl", "damping"):
             setattr(self, name, getattr(base, name))
         self.xpbd_iterations, self.xpbd_substeps = iterations, substeps
 
@@ -83,6 +83,8 @@ def main(argv=None) -> int:
                    help="XPBD substeps per frame (0: automatic, SolverXPBD.frame_substeps)")
     p.add_argument("--contact", choices=("on", "off"), default="on")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--section", default=SECTION,
+                   help="BENCHMARKS.md section to write (another pressure or mesh: its own)")
     p.add_argument("--no-md", action="store_true")
     args = p.parse_args(argv)
     wp.config.quiet = True
@@ -143,7 +145,7 @@ def main(argv=None) -> int:
     body = "\n".join(lines) + "\n"
     print(body)
     if not args.no_md:
-        write_section(SECTION, body)
+        write_section(args.section, body)
     return 0
 
 

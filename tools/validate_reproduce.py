@@ -1,7 +1,9 @@
 """`warpfinger reproduce --quick` against a medium run (same coarse mesh, schedules 2.5 times
-slower), written to VALIDATION.md: paper-protocol R^2 per pressure, and whether they agree.
+slower) or against the full run (the default mesh and schedules), written to VALIDATION.md:
+paper-protocol R^2 per pressure, and whether they agree.
 
     python tools/validate_reproduce.py --quick-dir runs/quick --medium-dir runs/medium
+    python tools/validate_reproduce.py --quick-dir runs/quick --full-dir runs/paper
 
 Each run reuses the finished case files already in its folder (reproduce does), so the
 second call of this script only redoes the readouts, the sweeps and the report.
@@ -29,8 +31,9 @@ TOLERANCE = 0.01
 so 1 - R^2 < 0.01) -- a quick run that moves a number by more could flip the claim."""
 
 
-def run(out: Path, extra, jobs: int) -> tuple[dict, float]:
-    argv = ["reproduce", "--quick", "--out", str(out), "--no-export", "--jobs", str(jobs)]
+def run(out: Path, extra, jobs: int, quick: bool = True) -> tuple[dict, float]:
+    argv = ["reproduce", *(["--quick"] if quick else []), "--out", str(out), "--no-export",
+            "--jobs", str(jobs)]
     for item in extra:
         argv += ["--set", item]
     start = time.perf_counter()
@@ -50,12 +53,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick-dir", type=Path, default=Path("runs/quick"))
     ap.add_argument("--medium-dir", type=Path, default=Path("runs/medium"))
+    ap.add_argument("--full-dir", type=Path, default=None,
+                    help="compare with the full run in this folder instead of a medium one")
     ap.add_argument("--jobs", type=int, default=2)
     args = ap.parse_args(argv)
+    full = args.full_dir is not None
+    other_dir = args.full_dir if full else args.medium_dir
+    name = "full" if full else "medium"
     quick, t_quick = run(args.quick_dir, (), args.jobs)
-    medium, t_medium = run(args.medium_dir, MEDIUM, args.jobs)
+    medium, t_medium = run(other_dir, () if full else MEDIUM, args.jobs, quick=not full)
     levels = [c["name"] for c in quick["scene"]["cases"] if c["kind"] == "level"]
-    rows = ["| sensors | target | case | R^2 quick | R^2 medium | difference | within "
+    rows = [f"| sensors | target | case | R^2 quick | R^2 {name} | difference | within "
             f"{TOLERANCE} |", "|---|---|---|---|---|---|---|"]
     agree = []
     for kind in ("deflection", "bend"):
@@ -66,29 +74,40 @@ def main(argv=None) -> int:
                 agree.append(abs(a - b) <= TOLERANCE)
                 rows.append(f"| {kind} | {target} | {case} | {a:.4f} | {b:.4f} | {a - b:+.4f} | "
                             f"{'yes' if agree[-1] else 'no'} |")
-    claims = ["| claim | quick | medium |", "|---|---|---|"]
+    claims = [f"| claim | quick | {name} |", "|---|---|---|"]
     for a, b in zip(quick["claims"], medium["claims"]):
         claims.append(f"| {a['id']} | {a['status']}: {a['measured']} | "
                       f"{b['status']}: {b['measured']} |")
     sq, sm = quick["scene"], medium["scene"]
     command = "python tools/validate_reproduce.py " + " ".join(sys.argv[1:])
+    if full:
+        runs = (f"Quick: `warpfinger reproduce --quick` ({sq['tet_count']:,} tets, "
+                f"{sq['max_size_mm']:g} mm grid, {sq['min_layers']} element through the walls, "
+                f"contact on), level cases {sq['ramp_s']:g} / {sq['hold_s']:g} / "
+                f"{sq['release_s']:g} s, random {sq['random_duration_s']:g} s; full: "
+                f"`warpfinger reproduce` ({sm['tet_count']:,} tets, {sm['max_size_mm']:g} mm "
+                f"grid, {sm['min_layers']} elements through the walls, contact on), "
+                f"{sm['ramp_s']:g} / {sm['hold_s']:g} / {sm['release_s']:g} s, random "
+                f"{sm['random_duration_s']:g} s.")
+    else:
+        runs = (f"Both runs: `warpfinger reproduce --quick` ({sq['tet_count']:,} tets, "
+                f"{sq['max_size_mm']:g} mm grid, {sq['min_layers']} element through the walls, "
+                f"contact on). Quick: level cases {sq['ramp_s']:g} / {sq['hold_s']:g} / "
+                f"{sq['release_s']:g} s, random {sq['random_duration_s']:g} s; medium: "
+                f"{sm['ramp_s']:g} / {sm['hold_s']:g} / {sm['release_s']:g} s, random "
+                f"{sm['random_duration_s']:g} s (`--set {' --set '.join(MEDIUM)}`).")
     text = "\n".join([
         f"Command: `{command}` ({platform.machine()}, {platform.system()}, shared 2-core "
-        f"machine). Both runs: `warpfinger reproduce --quick` ({sq['tet_count']:,} tets, "
-        f"{sq['max_size_mm']:g} mm grid, {sq['min_layers']} element through the walls, "
-        f"contact on). Quick: level cases {sq['ramp_s']:g} / {sq['hold_s']:g} / "
-        f"{sq['release_s']:g} s, random {sq['random_duration_s']:g} s; medium: "
-        f"{sm['ramp_s']:g} / {sm['hold_s']:g} / {sm['release_s']:g} s, random "
-        f"{sm['random_duration_s']:g} s (`--set {' --set '.join(MEDIUM)}`). Simulation wall "
-        f"time (the cases' wall_s in run/summary.json, summed; the machine was loaded): "
-        f"quick {sim_seconds(args.quick_dir):.0f} s, medium {sim_seconds(args.medium_dir):.0f} "
-        f"s; this call, reusing those cases: quick {t_quick:.0f} s, medium {t_medium:.0f} s.",
+        f"machine). {runs} Simulation wall time (the cases' wall_s in run/summary.json, "
+        f"summed; the machine was loaded): quick {sim_seconds(args.quick_dir):.0f} s, "
+        f"{name} {sim_seconds(other_dir):.0f} s; this call, reusing those cases: quick "
+        f"{t_quick:.0f} s, {name} {t_medium:.0f} s.",
         "",
         f"Tolerance: {TOLERANCE} in R^2, the resolution of the paper's claim (R^2 > 0.99). "
         f"Paper protocol (fit and score on the same case), the four paper points 2-5. "
         f"Within tolerance: {sum(agree)} of {len(agree)}.", "", *rows, "",
         "The claims of both reports:", "", *claims, ""])
-    write_section("Reproduce: quick against medium", text)
+    write_section(f"Reproduce: quick against {name}", text)
     print(text)
     return 0
 

@@ -35,7 +35,7 @@ class _Config:
     """The scene's solver settings with XPBD ones replaced."""
 
     def __init__(self, base, iterations):
-        for name in ("volumetric", "cfl_safety", "damping"):
+        for name in ("volumetric", "xpbd_cfl", "damping"):
             setattr(self, name, getattr(base, name))
         self.xpbd_iterations, self.xpbd_substeps = iterations, 0
 

@@ -436,8 +436,10 @@ class SolverConfig:
     domains (``warpfinger.smoothing``; accurate in bending with few elements through a
     wall, but see ``warpfinger.smoothing`` on large strain), or ``element``, each tet's
     own F. ``auto``: element (XPBD has only that: its constraints are per element)."""
-    cfl_safety: float = _key("cfl_safety", rule=FRACTION, default=0.5)
-    """Fraction of the estimated stable time step that is used."""
+    cfl_safety: float | None = _key("cfl_safety", rule=FRACTION, default=None)
+    """Explicit solver: fraction of the estimated stable time step that is used; absent,
+    0.75 with ``volumetric = "nodal"`` and 0.5 with ``"element"``, by the measured margins
+    of the estimate (``warpfinger.solver_explicit``, VALIDATION.md)."""
     damping: float = _key("damping_per_s", rule=NONNEG, default=0.0)
     """Mass-proportional damping rate alpha [1/s] (force -alpha m v)."""
     quasi_static: bool = _key("quasi_static", bool, default=False)
@@ -452,7 +454,11 @@ class SolverConfig:
     """XPBD (``kind = "xpbd"``): Gauss-Seidel sweeps over all constraints per substep."""
     xpbd_substeps: int = _key("xpbd_substeps_per_frame", int, rule=NONNEG, default=0)
     """XPBD: substeps per output frame; 0 for the fewest that keep the substep below
-    ``cfl_safety`` times the shear-wave limit (``SolverXPBD.stable_dt``)."""
+    ``xpbd_cfl`` times the shear-wave limit (``SolverXPBD.stable_dt``)."""
+    xpbd_cfl: float = _key("xpbd_cfl", rule=FRACTION, default=0.5)
+    """XPBD: fraction of the shear-wave limit taken as the substep when
+    ``xpbd_substeps_per_frame`` is 0 (an accuracy choice more than a stability one:
+    XPBD's error grows with the substep squared, VALIDATION.md)."""
 
     def check(self, s="solver"):
         if self.kind == "xpbd" and self.deviatoric == "edge":

@@ -22,13 +22,21 @@ it is why :meth:`SolverExplicit.relax` does not rely on the max-norm residual al
 Time step: symplectic Euler is stable for dt < 2 / omega_max. ``stable_dt`` estimates it
 as ``cfl_safety * min_e l_e / c_e`` from the *current* configuration (smallest altitude
 l_e, dilatational wave speed with the Yeoh tangent shear modulus at the current I1b), so
-it follows the body as elements stretch or flatten. Measured by power iteration on the
-project's meshes, 2 / omega_max = 0.89-0.92 min l/c for the element option and 1.08-1.17
-for the nodal one, so the default safety 0.5 runs at 0.43-0.56 of the limit (the estimate
-alone, safety 1, would not be safe for the element option). ``advance`` refreshes it every
+it follows the body as elements stretch or flatten. Measured (power and Arnoldi
+iteration on force differences, tools/validate_timestep.py and VALIDATION.md), 2 / omega_max
+is 0.89-0.98 min l/c for the element option and at least 1.08 for the nodal one, at rest;
+on the pressurised finger with contact the nodal ratio grows (the nodal volume averages
+the thin, stretched wall elements that set min l/c), to about 2 at 10 kPa on the default
+mesh. Hence the default safety (``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.69
+of the limit, and 0.5 for the element one, at most 0.56 (the estimate alone, safety 1,
+would not be safe for the element option). ``advance`` refreshes it every
 ``dt_refresh_steps`` steps: in 100 steps at dt about 1e-5 s even a strain rate of 100 /s
-changes an element's l_e / c_e by only about 10 %, well inside the factor 2 that the
-default safety 0.5 leaves.
+changes an element's l_e / c_e by only about 10 %, inside the margin either default leaves.
+A load applied at once deforms faster (19 kPa at once on the coarse finger: the estimate
+falls 7 % in the first 10 steps and 2.9 times in 100), so where the estimate fell by more
+than ``dt_drift`` (5 %) over an interval the next interval is halved, down to
+``dt_refresh_min_steps`` (10), and doubled back once it holds; a solver's first
+``advance`` starts at the shortest interval.
 """
 
 from __future__ import annotations
@@ -43,6 +51,12 @@ from warpfinger.errors import WarpfingerError
 from warpfinger.kernels import fem
 from warpfinger.model import Control, Model, State
 from warpfinger.smoothing import edge_domains
+
+
+DEFAULT_CFL = {"nodal": 0.75, "element": 0.5}
+"""``cfl_safety`` when the config gives none, by volumetric scheme: the measured
+2 / omega_max is at least 1.08 (nodal) and 0.89 (element) times the estimate min l / c,
+so these run at most at 0.69 and 0.56 of the limit (module docstring)."""
 
 
 class SimulationError(WarpfingerError):
@@ -127,7 +141,11 @@ class SolverExplicit:
     """
 
     dt_refresh_steps: int = 100
-    """``advance`` re-estimates the stable time step this often (see the module docstring)."""
+    """``advance`` re-estimates the stable time step at least this often (module docstring)."""
+    dt_refresh_min_steps: int = 10
+    """... and at most this often: where the estimate fell by more than ``dt_drift`` since
+    the last refresh, the interval halves, down to this; otherwise it doubles back."""
+    dt_drift: float = 0.05
     check_steps: int = 100
     """``advance`` runs :meth:`check` this often."""
     relax_cfl: float = 0.7
@@ -146,7 +164,8 @@ class SolverExplicit:
         self.deviatoric = deviatoric or deviatoric_scheme(config)
         if self.deviatoric not in _DEVIATORIC:
             raise ValueError(f"deviatoric = {self.deviatoric!r}: must be 'edge' or 'element'")
-        self.cfl_safety = float(getattr(config, "cfl_safety", 0.5))
+        safety = getattr(config, "cfl_safety", None)
+        self.cfl_safety = float(safety) if safety is not None else DEFAULT_CFL[volumetric]
         self.damping = float(getattr(config, "damping", 0.0))
         c0 = math.sqrt((model.bulk + 4.0 / 3.0 * model.mu0) / model.density)
         self.max_speed = float(max_speed) if max_speed is not None else c0
@@ -431,10 +450,17 @@ class SolverExplicit:
         """
         end = time + duration
         dt = 0.0
-        since_dt = self.dt_refresh_steps
+        # The first call starts at the shortest interval (nothing known of the motion yet).
+        since_dt = interval = getattr(self, "_refresh_interval", self.dt_refresh_min_steps)
         while time < end * (1.0 - 1e-12):
-            if since_dt >= self.dt_refresh_steps:
-                dt, since_dt = self.stable_dt(state), 0
+            if since_dt >= interval:
+                new = self.stable_dt(state)
+                if 0.0 < new < (1.0 - self.dt_drift) * dt:
+                    interval = max(self.dt_refresh_min_steps, interval // 2)
+                elif dt > 0.0:
+                    interval = min(self.dt_refresh_steps, 2 * interval)
+                dt, since_dt = new, 0
+                self._refresh_interval = interval
             h = min(dt, end - time)
             if on_step is not None:
                 on_step(time, control)

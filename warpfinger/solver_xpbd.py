@@ -23,7 +23,9 @@ at rest (kernels/xpbd.py), so within the iteration it is an explicit force: the 
 must resolve the shear waves. ``stable_dt`` is ``cfl_safety * min_e l_e / c_e`` with
 c_e = sqrt(4/3 mu_eff / rho), the explicit estimate without the bulk modulus (the volume
 term is implicit and sets no limit), so the step is sqrt((K + 4/3 mu) / (4/3 mu)) larger
-than the explicit solver's at the same safety: 6.2 for Ecoflex at nu = 0.49.
+than the explicit solver's at the same safety: 6.2 for Ecoflex at nu = 0.49. Here
+``cfl_safety`` is the scene's ``xpbd_cfl`` (default 0.5), not the explicit solver's
+``cfl_safety``: for XPBD it trades accuracy, not stability.
 ``frame_substeps`` takes the scene's ``xpbd_substeps`` per frame when given, else the
 fewest substeps that keep below ``stable_dt``.
 
@@ -148,7 +150,7 @@ class SolverXPBD:
 
     Args:
         model: The model to integrate.
-        config: A :class:`warpfinger.scene.SolverConfig` (``volumetric``, ``cfl_safety``,
+        config: A :class:`warpfinger.scene.SolverConfig` (``volumetric``, ``xpbd_cfl``,
             ``damping``, ``xpbd_iterations``, ``xpbd_substeps``); None for nodal / 0.5 /
             no damping / 2 iterations / automatic substeps.
         max_speed: Node speed [m/s] above which ``check`` reports a runaway (see
@@ -182,7 +184,7 @@ class SolverXPBD:
         if deviatoric_scheme(config) != "element":
             raise ValueError("deviatoric = 'edge' is not available with XPBD (its constraints "
                              "are per element); use 'element' or 'auto'")
-        self.cfl_safety = float(getattr(config, "cfl_safety", 0.5))
+        self.cfl_safety = float(getattr(config, "xpbd_cfl", 0.5))
         self.damping = float(getattr(config, "damping", 0.0))
         self.iterations = int(getattr(config, "xpbd_iterations", None) or 2)
         self.substeps = getattr(config, "xpbd_substeps", None) or None
