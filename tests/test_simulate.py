@@ -2,6 +2,11 @@
 clamp reaction, reproducibility, and blow-up handling (coarse cantilever, short runs)."""
 
 import json
+import os
+from pathlib import Path
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
@@ -131,3 +136,45 @@ def test_blow_up_keeps_good_frames_and_names_the_step(tmp_path, monkeypatch):
     assert not entry["complete"] and "step" in entry["failure"]
     with pytest.raises(WarpfingerError, match="holds no case"):
         load_run(tmp_path)   # a failed case is not read as a result
+
+
+_ORPHAN_PARENT = """
+import multiprocessing, os, sys, time
+from warpfinger.simulate import exit_with_parent
+
+def child(parent):
+    exit_with_parent(parent, period=0.05)
+    time.sleep(60)
+
+if __name__ == "__main__":
+    p = multiprocessing.get_context("spawn").Process(target=child, args=(os.getpid(),))
+    p.start()
+    with open(sys.argv[1], "w") as f:
+        f.write(str(p.pid))
+    time.sleep(1.0)   # the child is up and watching
+    os._exit(0)       # the parent dies without cleaning up, as under SIGKILL
+"""
+
+
+def test_a_worker_ends_when_its_parent_is_killed(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text(_ORPHAN_PARENT)
+    pid_file = tmp_path / "child.pid"
+    # No pipes: the child must not hold any stream this test waits on.
+    subprocess.run([sys.executable, str(script), str(pid_file)], stdin=subprocess.DEVNULL,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=60, check=True)
+    pid = int(pid_file.read_text())
+    deadline = time.monotonic() + 10.0
+    while time.monotonic() < deadline and _alive(pid):
+        time.sleep(0.05)
+    assert not _alive(pid)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie has exited: only its table entry waits for a parent to reap it.
+    stat = Path(f"/proc/{pid}/stat")
+    return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")

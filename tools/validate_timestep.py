@@ -124,6 +124,9 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                     help="override a key of the run's scene (solver or contact settings; "
                          "the mesh must stay the run's)")
+    ap.add_argument("--compare", nargs=2, metavar=("RUN_A", "RUN_B"), default=None,
+                    help="also compare the same cases of two runs of one scene at two "
+                         "safeties: steps and largest tip difference")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -135,9 +138,33 @@ def main(argv=None) -> int:
         solver, model, label = setup(cases[0], args.set)
         meshes.append(f"{label} ({run})")
         check_run(args, cases, solver, model, label, rows, t0)
+    compared = compare(*args.compare) if args.compare else []
     if not args.no_md:
-        write_md(args, meshes, rows)
+        write_md(args, meshes, rows, compared)
     return 0
+
+
+def compare(run_a, run_b) -> list[dict]:
+    """Steps, cfl_safety and the largest tip difference of the cases two runs share."""
+    from warpfinger.runs import load_summary
+
+    out = []
+    sa, sb = load_summary(run_a)["cases"], load_summary(run_b)["cases"]
+    b_cases = {c.name: c for c in load_run(run_b)}
+    for a in load_run(run_a):
+        b = b_cases.get(a.name)
+        if b is None or a.name not in sa or a.name not in sb:
+            continue
+        ta, tb = a["tip_m"] - a["settled_tip_m"], b["tip_m"] - b["settled_tip_m"]
+        peak = float(np.linalg.norm(ta, axis=1).max())
+        diff = float(np.linalg.norm(ta - tb, axis=1).max())
+        safety = [tomllib.loads(str(c["scene_toml"])).get("solver", {}).get("cfl_safety")
+                  for c in (a, b)]
+        out.append({"case": a.name, "steps": (sa[a.name]["steps"], sb[b.name]["steps"]),
+                    "safety": safety, "peak_mm": peak * 1e3, "diff_mm": diff * 1e3})
+        print(f"{a.name}: steps {out[-1]['steps']}, safety {safety}, peak tip "
+              f"{peak * 1e3:.3f} mm, largest difference {diff * 1e3:.4f} mm", flush=True)
+    return out
 
 
 def setup(case, overrides):
@@ -202,11 +229,12 @@ def _elastic_only(solver, state) -> float:
         solver.contact = contact
 
 
-def write_md(args, meshes, rows) -> None:
+def write_md(args, meshes, rows, compared) -> None:
     cmd = "python tools/validate_timestep.py " + " ".join(
         a for a in (f"--run {' '.join(args.run)}",
                     f"--cases {' '.join(args.cases)}" if args.cases else "",
-                    *(f"--set {s}" for s in args.set)) if a)
+                    *(f"--set {s}" for s in args.set),
+                    f"--compare {' '.join(args.compare)}" if args.compare else "") if a)
     lines = [
         f"Command: `{cmd}` ({platform.machine()}, {platform.system()}). Runs: "
         + "; ".join(meshes) + ". States are frames of the runs (nodes as written, float32) "
@@ -235,6 +263,18 @@ def write_md(args, meshes, rows) -> None:
     worst = max(rows, key=lambda r: r["at_safety"])
     lines += ["", f"Largest dt / limit at the default safety: {worst['at_safety']:.3f} "
               f"({worst['mesh']}, {worst['state']}; rho {worst['rho']:.3f})."]
+    if compared:
+        lines += ["", f"The same cases at two safeties ({args.compare[0]} against "
+                  f"{args.compare[1]}; a run's scene without the key ran at the default, "
+                  "0.75): steps, and the largest distance between the two tip trajectories "
+                  "over all frames against the peak tip displacement.", "",
+                  "| case | cfl_safety | steps | peak tip [mm] | largest difference [mm] | "
+                  "relative |", "|---|---|---|---|---|---|"]
+        for c in compared:
+            s = " / ".join("0.75" if v is None else f"{v:g}" for v in c["safety"])
+            lines.append(f"| {c['case']} | {s} | {c['steps'][0]:,} / {c['steps'][1]:,} | "
+                         f"{c['peak_mm']:.3f} | {c['diff_mm']:.4f} | "
+                         f"{c['diff_mm'] / c['peak_mm']:.1e} |")
     validation_md.write_section(SECTION, "\n".join(lines))
 
 

@@ -547,6 +547,7 @@ def _worker_init(scene, mesh, device, quasi_static, duration, show_progress, set
     global _worker_runner
     import warp as wp
 
+    exit_with_parent(os.getppid())
     wp.config.quiet = True
     runner = CaseRunner(scene, mesh, device=device, quasi_static=quasi_static,
                         duration=duration, stream=_LineStream(sys.stderr) if show_progress
@@ -556,6 +557,24 @@ def _worker_init(scene, mesh, device, quasi_static, duration, show_progress, set
         getattr(state, name).assign(settled[name])
     runner._settled, runner._settle_result = state, settle_result
     _worker_runner = runner
+
+
+def exit_with_parent(parent: int, period: float = 2.0) -> None:
+    """End this process once ``parent`` is gone.
+
+    A worker whose parent was killed (SIGTERM or SIGKILL, which it cannot forward; Ctrl-C
+    reaches the whole process group) would otherwise go on simulating, unseen, on a core
+    the user believes free. A daemon thread checks every ``period`` seconds whether this
+    process has been re-parented.
+    """
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="warpfinger-parent-watch").start()
 
 
 def _worker_run(spec: CaseSpec) -> dict:
