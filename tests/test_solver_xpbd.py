@@ -267,8 +267,8 @@ def test_finger_quasi_static_tip_matches_explicit_by_continuation():
     result = solver.relax(state, control, tol=tol)
     assert result.converged
     tip = probes.read(state.positions())[0] - tip0
-    # Same energy: |tip - ref| <= XPBD's O(h^2) offset at relax_cfl = 0.25 (1.1 % here,
-    # 1.75 % on the 6 mm finger, where it falls 10.3 -> 1.75 -> 0.29 % over substeps 0.5,
+    # Same energy: |tip - ref| <= XPBD's O(h^2) offset at the default relax_cfl = 0.125
+    # (0.29 % on the 6 mm finger, where it falls 10.3 -> 1.75 -> 0.29 % over substeps 0.5,
     # 0.25, 0.125: VALIDATION.md) + both solves' remaining motion (tol each, 0.2 %); 3 % is
     # the project's XPBD-to-explicit bound (cantilever above), a quarter of the 12.0 % the
     # premature stop left on this mesh.

@@ -165,12 +165,14 @@ class SolverXPBD:
     pressed together (tests/test_solver_xpbd.py): the penalty force read at the XPBD state
     is 15 times the load with 1 pass (the skin under-resolved), 1.15 with 8, 0.82 with
     8 iterations x 8 passes (converged: the O(h^2) offset, 6e-8 m, on a 0.3 um closure)."""
-    relax_cfl: float = 0.25
+    relax_cfl: float = 0.125
     """Fraction of the shear-wave limit used by :meth:`relax`. XPBD's fixed point is off the
     equilibrium by O(h^2) (measured order 2.0 on a stretched cube, tests/test_solver_xpbd.py);
     on the cantilever at 2 iterations the tip is 2.0 % soft at 0.5 and 0.25 % at 0.25, on
-    the coarse finger at 4 kPa 10.3 % at 0.5, 1.75 % at 0.25 and 0.29 % at 0.125
-    (VALIDATION.md)."""
+    the coarse finger at 4 kPa 10.3 % at 0.5, 1.75 % at 0.25 and 0.29 % at 0.125, and at
+    10 kPa, with the walls in contact, 71 % at 0.5, 8.4 % at 0.25 and 2.2 % at 0.125
+    (VALIDATION.md): 0.125 is the largest of these within 3 % of the explicit solver at
+    both pressures (and at 19 kPa 0.25 inverts an element of the coarse finger)."""
     relax_secants: int = 3
     """:meth:`relax` damps with the smallest of this many last window secants (see there)."""
 
