@@ -22,11 +22,13 @@ from warpfinger.mesher import build_mesh
 from warpfinger.model import build_model
 from warpfinger.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SolverExplicit
+from warpfinger.solver_explicit import SimulationError, SolverExplicit
 from warpfinger.solver_xpbd import SolverXPBD
 from validation_md import write_section
 
 RELAX_TOL = 1e-3
+FAILED: list = []
+"""(solver, pressure [Pa], message) of every solve that blew up (the later levels are skipped)."""
 NOT_CONVERGED: list = []
 """(solver, pressure [Pa], final motion) of every solve that hit its step budget."""
 
@@ -64,9 +66,15 @@ def tips(solver, model, probes, pressures_pa) -> tuple[list, float]:
         raise RuntimeError(f"settling did not converge ({result})")
     tip0 = probes.read(state.positions())[0]
     out = []
-    for p in pressures_pa:
+    for k, p in enumerate(pressures_pa):
         control.set_pressure(p)
-        result = solver.relax(state, control, tol=RELAX_TOL)
+        try:
+            result = solver.relax(state, control, tol=RELAX_TOL)
+        except SimulationError as exc:  # a blow-up is a result: in the table, not a crash
+            print(f"{p} Pa: {exc}", flush=True)
+            FAILED.append((type(solver).__name__, p, str(exc)))
+            out += [np.full(3, np.nan)] * (len(pressures_pa) - k)
+            break
         if not result.converged:  # reported in the table, not hidden
             print(f"{p} Pa: not converged, motion {result.motion:.3g}", flush=True)
             NOT_CONVERGED.append((type(solver).__name__, p, result.motion))
@@ -191,9 +199,14 @@ def main(argv=None) -> int:
         "shear-wave limit min l_e / c_e, c_e = sqrt(4/3 mu / rho).", "",
         "| p [kPa] | explicit tip dx, dz [mm] | XPBD tip dx, dz [mm] | difference / |tip| |",
         "|---|---|---|---|"]
+    def pair(t):
+        return "failed" if not np.isfinite(t).all() else f"{t[0] * 1e3:+.3f}, {t[2] * 1e3:+.3f}"
+
+    def percent(d):
+        return "-" if d != d else f"{d * 100:.2f} %"
+
     for k, r, g in zip(args.pressures_kpa, ref, got):
-        lines.append(f"| {k:g} | {r[0] * 1e3:+.3f}, {r[2] * 1e3:+.3f} | "
-                     f"{g[0] * 1e3:+.3f}, {g[2] * 1e3:+.3f} | {rel(g, r) * 100:.2f} % |")
+        lines.append(f"| {k:g} | {pair(r)} | {pair(g)} | {percent(rel(g, r))} |")
     lines += ["", f"Wall time (settle + all pressures): explicit {t_ex:.0f} s, XPBD {t_x:.0f} s.",
               "", f"Substep and iterations, {args.study_kpa:g} kPa (explicit tip "
               f"dz {ref_s[0][2] * 1e3:+.3f} mm):", "",
@@ -201,7 +214,10 @@ def main(argv=None) -> int:
               "/ |tip| | wall [s] |", "|---|---|---|---|---|"]
     for cfl, n, tip, d, wall in study:
         wall = "(main run)" if wall != wall else f"{wall:.0f}"
-        lines.append(f"| {cfl:g} | {n} | {tip[2] * 1e3:+.3f} | {d * 100:.2f} % | {wall} |")
+        dz = "failed" if not np.isfinite(tip).all() else f"{tip[2] * 1e3:+.3f}"
+        lines.append(f"| {cfl:g} | {n} | {dz} | {percent(d)} | {wall} |")
+    for name, pa_, message in FAILED:
+        lines.append(f"- {name} at {pa_ / 1e3:g} kPa failed: {message}")
     for name, pa_, motion in NOT_CONVERGED:
         lines.append(f"- {name} at {pa_ / 1e3:g} kPa stopped at its step budget, window motion "
                      f"{motion:.3g} of its displacement (tol {RELAX_TOL:g}).")

@@ -172,7 +172,9 @@ class SolverXPBD:
     the coarse finger at 4 kPa 10.3 % at 0.5, 1.75 % at 0.25 and 0.29 % at 0.125, and at
     10 kPa, with the walls in contact, 71 % at 0.5, 8.4 % at 0.25 and 2.2 % at 0.125
     (VALIDATION.md): 0.125 is the largest of these within 3 % of the explicit solver at
-    both pressures (and at 19 kPa 0.25 inverts an element of the coarse finger)."""
+    both pressures. At 19 kPa, applied at once from the settled state, the relaxation
+    inverts an element of the coarse finger at 0.25 and at 0.125 alike (VALIDATION.md,
+    "XPBD solver: finger at 19 kPa with contact"), where the explicit one converges."""
     relax_secants: int = 3
     """:meth:`relax` damps with the smallest of this many last window secants (see there)."""
 
