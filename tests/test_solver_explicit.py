@@ -246,12 +246,12 @@ def test_uniaxial_tension_matches_compressible_closed_form(volumetric):
 def test_symplectic_euler_is_stable_below_two_over_omega_max_only():
     scene, mesh, model, solver = box(20, 5, 5, 2.5, 2, NO_GRAVITY)
     omega = lowest_and_highest_omega(model, solver)
-    # CFL estimate vs the exact limit: measured 2 / omega_max >= 1.08 min l/c with the
-    # nodal volume on the project's meshes (VALIDATION.md, "Explicit solver: time step
+    # CFL estimate vs the exact limit at rest: measured 2 / omega_max >= 1.17 min l/c with
+    # the nodal volume on the project's meshes (VALIDATION.md, "Explicit solver: time step
     # against the stability limit"); the default safety 0.75 then takes at most
-    # 0.75 / 1.08 = 0.69 of the limit.
+    # 0.75 / 1.17 = 0.64 of the limit.
     assert solver.cfl_safety == DEFAULT_CFL["nodal"] == 0.75
-    assert solver.stable_dt(model.state()) <= 0.75 / 1.08 * 2.0 / omega
+    assert solver.stable_dt(model.state()) <= 0.75 / 1.17 * 2.0 / omega
     rng = np.random.default_rng(6)
 
     def amplitude_after(dt, steps=100):

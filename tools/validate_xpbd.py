@@ -72,7 +72,10 @@ def tips(solver, model, probes, pressures_pa) -> tuple[list, float]:
             result = solver.relax(state, control, tol=RELAX_TOL)
         except SimulationError as exc:  # a blow-up is a result: in the table, not a crash
             print(f"{p} Pa: {exc}", flush=True)
-            FAILED.append((type(solver).__name__, p, str(exc)))
+            name = type(solver).__name__
+            if isinstance(solver, SolverXPBD):
+                name += f" (relax substep {solver.relax_cfl:g})"
+            FAILED.append((name, p, str(exc)))
             out += [np.full(3, np.nan)] * (len(pressures_pa) - k)
             break
         if not result.converged:  # reported in the table, not hidden

@@ -24,11 +24,13 @@ as ``cfl_safety * min_e l_e / c_e`` from the *current* configuration (smallest a
 l_e, dilatational wave speed with the Yeoh tangent shear modulus at the current I1b), so
 it follows the body as elements stretch or flatten. Measured (power and Arnoldi
 iteration on force differences, tools/validate_timestep.py and VALIDATION.md), 2 / omega_max
-is 0.89-0.98 min l/c for the element option and at least 1.08 for the nodal one, at rest;
-on the pressurised finger with contact the nodal ratio grows (the nodal volume averages
-the thin, stretched wall elements that set min l/c), to about 2 at 10 kPa on the default
-mesh. Hence the default safety (``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.69
-of the limit, and 0.5 for the element one, at most 0.56 (the estimate alone, safety 1,
+is 0.89-0.98 times the estimate (with contact: ``limit_dt``) for the element option at
+rest and 1.17-1.31 for the nodal one; on the pressurised finger the nodal ratio mostly
+grows (the nodal volume averages the thin, stretched wall elements that set min l/c), to
+2.2 at 10 kPa on the default mesh, but on the coarse finger at 19 kPa, with elements
+flattened to J = 0.13, it falls to 1.006, the least measured. Hence the default safety
+(``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.75 of the limit in every state
+measured, and 0.5 for the element one, at most 0.56 at rest (the estimate alone, safety 1,
 would not be safe for the element option). ``advance`` refreshes it every
 ``dt_refresh_steps`` steps: in 100 steps at dt about 1e-5 s even a strain rate of 100 /s
 changes an element's l_e / c_e by only about 10 %, inside the margin either default leaves.
@@ -55,8 +57,8 @@ from warpfinger.smoothing import edge_domains
 
 DEFAULT_CFL = {"nodal": 0.75, "element": 0.5}
 """``cfl_safety`` when the config gives none, by volumetric scheme: the measured
-2 / omega_max is at least 1.08 (nodal) and 0.89 (element) times the estimate min l / c,
-so these run at most at 0.69 and 0.56 of the limit (module docstring)."""
+2 / omega_max is at least 1.0 (nodal, every state measured) and 0.89 (element, at rest)
+times the estimate, so these run at most at 0.75 and 0.56 of the limit (module docstring)."""
 
 
 class SimulationError(WarpfingerError):
