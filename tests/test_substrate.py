@@ -115,10 +115,11 @@ def test_time_step_bound_covers_the_bars(finger):
     from warpfinger.solver_explicit import SolverExplicit
 
     state = model.state()
-    plain = SolverExplicit(model, None).stable_dt(state)
+    solver = SolverExplicit(model, None)
+    plain, s = solver.stable_dt(state), solver.cfl_safety
     with_bars = SolverExplicit(model, None, substrate=sub).stable_dt(state)
-    # 1 / sqrt(1 / dt^2 + (omega_s / 2)^2) applied before the safety factor 0.5.
-    expect = 0.5 / np.sqrt((0.5 / plain) ** 2 + (0.5 * sub.omega_max()) ** 2)
+    # 1 / sqrt(1 / dt^2 + (omega_s / 2)^2) applied before the safety factor s.
+    expect = s / np.sqrt((s / plain) ** 2 + (0.5 * sub.omega_max()) ** 2)
     assert with_bars == pytest.approx(expect, rel=1e-12)
     # omega_s bounds the bars' true highest frequency: power iteration on M^-1 K_s.
     k = np.zeros((3 * model.node_count,) * 2)

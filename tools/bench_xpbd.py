@@ -110,6 +110,7 @@ def main(argv=None) -> int:
     peak = float(np.linalg.norm(ref, axis=1).max())
     sim = frames / rate
     rows = [("explicit", "-", steps_ex, wall_ex, 0.0)]
+    failures = []
     print(f"explicit: {steps_ex} steps, {wall_ex:.1f} s, peak tip {peak * 1e3:.2f} mm",
           flush=True)
     for n in args.substeps:
@@ -121,6 +122,7 @@ def main(argv=None) -> int:
         except Exception as exc:  # a blow-up is a result here: report it
             print(f"xpbd substeps {n}: {exc}", flush=True)
             rows.append((f"XPBD, {args.iterations} it", n, 0, float("nan"), float("nan")))
+            failures.append((n, str(exc).split(". Hint")[0]))
             continue
         rows.append((f"XPBD, {args.iterations} it", n or f"auto ({steps // frames})", steps,
                      wall, err))
@@ -139,9 +141,14 @@ def main(argv=None) -> int:
              "| solver | substeps per frame | substep [us] | wall [s] | simulated s per "
              "wall s | max tip error |", "|---|---|---|---|---|---|"]
     for name, n, steps, wall, err in rows:
-        h = sim / steps * 1e6 if steps else float("nan")
+        if not steps:
+            lines.append(f"| {name} | {n} | {sim / frames / n * 1e6:.1f} | failed | - | - |")
+            continue
+        h = sim / steps * 1e6
         lines.append(f"| {name} | {n} | {h:.1f} | {wall:.1f} | {sim / wall:.4f} | "
                      f"{err * 100:.2f} % |")
+    if failures:
+        lines += ["", *(f"- XPBD at {n} substeps per frame failed: {msg}." for n, msg in failures)]
     body = "\n".join(lines) + "\n"
     print(body)
     if not args.no_md:
