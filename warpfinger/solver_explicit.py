@@ -28,10 +28,10 @@ is 0.89-0.98 times the estimate (with contact: ``limit_dt``) for the element opt
 rest and 1.17-1.31 for the nodal one; on the pressurised finger the nodal ratio mostly
 grows (the nodal volume averages the thin, stretched wall elements that set min l/c), to
 2.2 at 10 kPa on the default mesh, but on the coarse finger at 19 kPa, its elements the
-most flattened of all states measured, it falls to 1.006, the least measured. Hence the default safety
-(``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.75 of the limit in every state
-measured, and 0.5 for the element one, at most 0.56 at rest (the estimate alone, safety 1,
-would not be safe for the element option). ``advance`` refreshes it every
+most flattened of all states measured, it falls to 1.006, the least measured. Hence the
+default safety (``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.75 of the limit in
+every state measured, and 0.5 for the element one, at most 0.56 at rest (the estimate
+alone, safety 1, would not be safe for the element option). ``advance`` refreshes it every
 ``dt_refresh_steps`` steps: in 100 steps at dt about 1e-5 s even a strain rate of 100 /s
 changes an element's l_e / c_e by only about 10 %, inside the margin either default leaves.
 A load applied at once deforms faster (19 kPa at once on the coarse finger: the estimate
