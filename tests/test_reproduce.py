@@ -282,3 +282,53 @@ def test_substrate_comparison_in_claims_and_report(study):
     for case in summary["motion"]:
         a = summary["motion"][case]["peak_bottom_strain"]
         assert f"| {case} |" in section and f"{a:.4f} -> {0.5 * a:.4f}" in section
+
+
+class _ArcCase:
+    """A finger whose bottom line is a circular arc of rest length L curling toward -z
+    at constant curvature, its tip angle theta rising from 0 to ``theta_max`` under a
+    pressure that rises with it, then held."""
+
+    def __init__(self, theta_max: float, frames: int = 361, length: float = 0.1):
+        self.length = length
+        s = np.linspace(0.0, length, 201)
+        theta = np.concatenate((np.linspace(0.0, theta_max, frames), [theta_max] * 20))
+        kappa = np.maximum(theta / length, 1e-12)[:, None]
+        line = np.zeros((theta.size, s.size, 3))
+        line[:, :, 0] = np.sin(kappa * s) / kappa
+        line[:, :, 2] = -(1.0 - np.cos(kappa * s)) / kappa
+        self.arrays = {"bottom_line_s_m": s, "bottom_line_m": line,
+                       "settled_bottom_line_m": line[0],
+                       "pressure_pa": (1e3 * theta / theta_max)[:, None]}
+        self.tip_displacement = line[:, -1] - line[0, -1]
+
+    def __getitem__(self, key):
+        return self.arrays[key]
+
+
+def test_tip_motion_measures_how_far_a_curling_tip_turns_back():
+    from warpfinger.reproduce import TURN_BACK, _turn_back_text, tip_motion
+
+    # Tip of an arc of length L at angle t: z = -L (1 - cos t) / t, lowest where its
+    # derivative vanishes, t sin t = 1 - cos t: t* = 2.3311 rad (133.6 deg). Curled to
+    # 300 deg the tip has come back by L [(1 - cos t*) / t* - (1 - cos 300 deg) / 300 deg].
+    # Frames 300/360 deg apart sample the minimum to 1/2 |z''| dt^2 < 1e-4 L
+    # (|z''| < 0.5 L / rad^2 there).
+    t_star = 2.3311
+    assert t_star * math.sin(t_star) == pytest.approx(1.0 - math.cos(t_star), abs=1e-4)
+    curl = _ArcCase(math.radians(300.0))
+    m = tip_motion(curl, clamp_length=0.0)
+    lo = (1.0 - math.cos(t_star)) / t_star
+    t_end = math.radians(300.0)
+    expected = curl.length * (lo - (1.0 - math.cos(t_end)) / t_end) * 1e3
+    assert m["dz_turn_back_mm"] == pytest.approx(expected, abs=1e-4 * curl.length * 1e3)
+    assert m["peak_angle_deg"] == pytest.approx(300.0, abs=0.5)
+    # Below t* the tip only goes down: nothing turns back.
+    bend = tip_motion(_ArcCase(math.radians(120.0)), clamp_length=0.0)
+    assert bend["dz_turn_back_mm"] == pytest.approx(0.0, abs=1e-9)
+    # The bend claim names the reversing case only.
+    numbers = {"motion": {"p10kPa": bend, "p19kPa": m}}
+    assert m["dz_turn_back_mm"] > TURN_BACK * m["peak_displacement_mm"]
+    text = _turn_back_text(numbers, ["p10kPa", "p19kPa"])
+    assert "p19kPa" in text and "p10kPa" not in text
+    assert _turn_back_text({"motion": {"p10kPa": bend}}, ["p10kPa"]) == ""

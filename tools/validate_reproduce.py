@@ -74,6 +74,13 @@ def main(argv=None) -> int:
                 agree.append(abs(a - b) <= TOLERANCE)
                 rows.append(f"| {kind} | {target} | {case} | {a:.4f} | {b:.4f} | {a - b:+.4f} | "
                             f"{'yes' if agree[-1] else 'no'} |")
+    motion = [f"| case | peak tip [mm] quick / {name} | peak tip angle [deg] | tip z turns "
+              f"back [mm] |", "|---|---|---|---|"]
+    for case in quick["motion"]:
+        a, b = quick["motion"][case], medium["motion"][case]
+        motion.append(" | ".join([f"| {case}"] + [
+            f"{a[k]:.1f} / {b[k]:.1f}" for k in ("peak_displacement_mm", "peak_angle_deg",
+                                                  "dz_turn_back_mm")]) + " |")
     claims = [f"| claim | quick | {name} |", "|---|---|---|"]
     for a, b in zip(quick["claims"], medium["claims"]):
         claims.append(f"| {a['id']} | {a['status']}: {a['measured']} | "
@@ -106,6 +113,10 @@ def main(argv=None) -> int:
         f"Tolerance: {TOLERANCE} in R^2, the resolution of the paper's claim (R^2 > 0.99). "
         f"Paper protocol (fit and score on the same case), the four paper points 2-5. "
         f"Within tolerance: {sum(agree)} of {len(agree)}.", "", *rows, "",
+        "How far the tip went (`motion` of study.json): the peak tip displacement and bending "
+        "angle, and how far the tip's z came back from its lowest value while the load rose "
+        "and held (`dz_turn_back_mm`; a bend readout, linear in angles that grow with "
+        "pressure, cannot follow a reversing target):", "", *motion, "",
         "The claims of both reports:", "", *claims, ""])
     write_section(f"Reproduce: quick against {name}", text)
     print(text)

@@ -313,7 +313,11 @@ def tip_motion(case, clamp_length: float) -> dict:
     The angle is the direction of the bottom centre line at the tip in the x-z plane,
     from +x toward -z (toward the bottom face) [deg], unwrapped over the frames and
     measured from the settled state: it grows as the finger curls, also past 90 deg where
-    the tip's z displacement turns back.
+    the tip's z displacement turns back. ``dz_turn_back_mm``: how far the tip's z comes
+    back from its lowest value while the load rises and holds (up to the last frame at
+    the peak pressure), dz(last) - min dz >= 0 [mm]; 0 for a tip that only goes down.
+    A linear readout of bend angles, which grow with pressure, cannot follow such a
+    reversing target.
     """
     from warpfinger.sensors import axial_strain, line_tangents
 
@@ -328,9 +332,11 @@ def tip_motion(case, clamp_length: float) -> dict:
     d = case.tip_displacement * 1e3
     p = np.asarray(case["pressure_pa"]).max(axis=1)
     rising = p > 0
+    loaded = d[: int(np.flatnonzero(p >= p.max())[-1]) + 1, 2]
     return {"peak_displacement_mm": float(np.linalg.norm(d, axis=1).max()),
             "peak_angle_deg": float(angle.max()),
             "peak_bottom_strain": float(strain.max()),
+            "dz_turn_back_mm": float(loaded[-1] - loaded.min()),
             "mean_dz_while_pressurised_mm": float(d[rising, 2].mean()) if rising.any()
             else 0.0,
             "final_displacement_mm": d[-1].tolist(),
@@ -535,11 +541,29 @@ def check_claims(numbers: dict, variant: dict | None = None, *,
                           f"{best4 - paper4:.4f}", "gap < 0.01", best4 - paper4 < 0.01))
     r2 = _level_r2(bend, "paper", "z", levels)
     out.append(_claim("3-bend", "bend sensors at points 2-5 (the experiment's kind), no noise, "
-                      "paper protocol, tip z", _r2_text(r2), f"every R^2 > {TARGET_R2}",
-                      min(r2.values()) > TARGET_R2))
+                      "paper protocol, tip z", _r2_text(r2) + _turn_back_text(numbers, levels),
+                      f"every R^2 > {TARGET_R2}", min(r2.values()) > TARGET_R2))
     out.append(_noise_claim(numbers["noise"], levels))
     out.append(_substrate_claim(numbers, variant, substrate_note, levels))
     return out
+
+
+TURN_BACK = 0.05
+"""A case's tip z "turns back" when it comes back by more than this fraction of the
+peak tip displacement while the load rises and holds (:func:`tip_motion`)."""
+
+
+def _turn_back_text(numbers: dict, levels: list[str]) -> str:
+    """Why a bend readout of tip z can fail: the cases whose tip z reverses under load."""
+    motion = numbers["motion"]
+    back = [c for c in levels if motion[c].get("dz_turn_back_mm", 0.0)
+            > TURN_BACK * motion[c]["peak_displacement_mm"]]
+    if not back:
+        return ""
+    return ("; tip z turns back under load at " + ", ".join(
+        f"{c} (by {motion[c]['dz_turn_back_mm']:.1f} mm, the tip curled to "
+        f"{motion[c]['peak_angle_deg']:.0f} deg)" for c in back)
+        + ": bend angles grow with pressure, so no linear map of them follows it")
 
 
 def _noise_claim(rows: list[dict], levels: list[str]) -> dict:
