@@ -1,0 +1,169 @@
+"""The default finger at the end of a pressure hold, 4 to 30 kPa, and its change under mesh
+refinement: the transient counterpart of the quasi-static contact checks.
+
+A level case pressurises over ``pressure.ramp_s`` and holds; with the scene's damping
+(20 /s, mass-proportional) the finger comes to rest during the hold, so the hold's last
+frame approximates the static equilibrium at that pressure reached along the physical
+(dynamic) load path -- which also passes the limit point where the walls balloon, where
+the quasi-static continuation of ``SolverStatic`` stalls. For each case file this tool
+reports, at the last frame at the peak pressure:
+
+- the tip displacement from the settled state and the tip's bending angle (bottom centre
+  line at the tip, from +x toward -z, unwrapped over the frames);
+- how far from rest the finger still is: the tip's distance travelled over the last
+  ``--window`` s of the hold, over |u|;
+- the smallest element volume ratio J over the frames up to then, and the deepest
+  pass-through of a surface vertex into the solid (``ContactPenalty.penetration``) over
+  every ``--stride``-th of those frames and the last one;
+
+and, for cases of equal pressure on different meshes, the relative change of the tip
+displacement |u_a - u_b| / |u_b|, against the 3 % asked of the quasi-static tip.
+
+Usage: python tools/validate_hold.py CASE.npz [CASE.npz ...] [--window 0.1]
+Writes the section "Contact: the default finger at the end of a pressure hold".
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import tomllib
+
+import numpy as np
+import warp as wp
+
+import validation_md
+from bench_study import deepest_pass_through, min_volume_ratio
+
+from warpfinger.contact import ContactPenalty
+from warpfinger.mesher import build_mesh
+from warpfinger.model import build_model
+from warpfinger.reproduce import tip_motion
+from warpfinger.runs import load_case
+from warpfinger.scene import scene_from_dict
+from warpfinger.sensors import line_tangents
+
+SECTION = "Contact: the default finger at the end of a pressure hold"
+TOLERANCE = 0.03
+"""Tip change asked between the default element size and one finer (the contact issue's
+quasi-static criterion, applied here to the hold's end)."""
+
+
+def hold_end(case) -> int:
+    """Index of the last frame at the case's peak pressure."""
+    p = np.asarray(case["pressure_pa"], np.float64).max(axis=1)
+    return int(np.flatnonzero(p >= p.max())[-1])
+
+
+def tip_angles(case) -> np.ndarray:
+    """Bending angle of the tip [deg] per frame, unwrapped, from the settled state."""
+    s = case["bottom_line_s_m"]
+    t = line_tangents(s, case["bottom_line_m"], s[-1:])[:, 0]
+    t0 = line_tangents(s, case["settled_bottom_line_m"], s[-1:])[0]
+    return (np.degrees(np.unwrap(np.arctan2(-t[:, 2], t[:, 0])))
+            - np.degrees(np.arctan2(-t0[2], t0[0])))
+
+
+def check_case(path, window: float, stride: int) -> dict:
+    case = load_case(path)
+    scene = scene_from_dict(tomllib.loads(str(case["scene_toml"])), name=case.name)
+    mesh = build_mesh(scene)
+    if len(mesh.points) != case["node_points_m"].shape[1]:
+        sys.exit(f"validate_hold: {path}: its scene meshes to {len(mesh.points)} nodes, its "
+                 f"frames have {case['node_points_m'].shape[1]}")
+    model = build_model(scene, mesh)
+    contact = ContactPenalty.from_config(model, scene.contact)
+    k = hold_end(case)
+    time = case.time
+    back = int(np.searchsorted(time, time[k] - window - 1e-9))
+    tip = case.tip_displacement
+    u = tip[k]
+    path_len = float(np.linalg.norm(np.diff(tip[back:k + 1], axis=0), axis=1).sum())
+    upto = type(case)(case.name, case.path, dict(case.arrays))
+    upto.arrays["node_points_m"] = case["node_points_m"][: k + 1]
+    j, j_at = min_volume_ratio(upto)
+    frames = sorted(set(range(0, k + 1, stride)) | {k})
+    depth, _ = (deepest_pass_through(case, contact, model, frames) if contact is not None
+                else (float("nan"), -1))
+    p = float(np.asarray(case["pressure_pa"]).max()) / 1e3
+    return {"path": str(path), "case": case.name, "p_kpa": p, "t_end": float(time[k]),
+            "hold_s": float(time[k] - time[int(np.flatnonzero(
+                np.asarray(case["pressure_pa"]).max(axis=1) >= p * 1e3)[0])]),
+            "mesh": f"{scene.mesh.max_size * 1e3:g} mm / {scene.mesh.min_layers} layers",
+            "tets": model.tet_count, "u_mm": u * 1e3, "angle": float(tip_angles(case)[k]),
+            "moving": path_len / max(float(np.linalg.norm(u)), 1e-300),
+            "min_j": j, "min_j_t": float(time[j_at]), "pass_mm": depth * 1e3,
+            "turn_back_mm": tip_motion(case, scene.clamp.length)["dz_turn_back_mm"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("cases", nargs="+", help="level-case files (.npz) of finished runs")
+    ap.add_argument("--window", type=float, default=0.1,
+                    help="end of the hold over which the tip's remaining motion is summed [s]")
+    ap.add_argument("--stride", type=int, default=10, help="pass-through every N-th frame")
+    ap.add_argument("--no-md", action="store_true", help="print only")
+    args = ap.parse_args(argv)
+    wp.config.quiet = True
+    rows = []
+    for path in args.cases:
+        rows.append(check_case(path, args.window, args.stride))
+        print(rows[-1], flush=True)
+    lines = [
+        f"Command: `python tools/validate_hold.py {' '.join(argv if argv is not None else sys.argv[1:])}` "
+        f"({platform.machine()}, {platform.system()}). Level cases of the default finger "
+        "(contact on, the scene's explicit solver and damping), each at the last frame of its "
+        "hold at the peak pressure. Tip from the settled state; angle of the bottom centre "
+        "line at the tip (from +x toward -z, unwrapped); still moving: the tip's path over "
+        f"the last {args.window:g} s of the hold over |u| (0 at rest); min J and the deepest "
+        "pass-through (winding number of the surface) over the frames up to the hold's end "
+        f"(pass-through: every {args.stride}th and the last).",
+        "",
+        "| case file | mesh | tets | p [kPa] | hold [s] | tip dx [mm] | tip dz [mm] | |u| [mm] "
+        "| angle [deg] | tip z turned back [mm] | still moving | min J (t [s]) | "
+        "pass-through [mm] |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        u = r["u_mm"]
+        lines.append(f"| {r['path']} | {r['mesh']} | {r['tets']:,} | {r['p_kpa']:.1f} | "
+                     f"{r['hold_s']:.2f} | {u[0]:+.2f} | {u[2]:+.2f} | {np.linalg.norm(u):.2f} | "
+                     f"{r['angle']:.1f} | {r['turn_back_mm']:.1f} | {r['moving']:.4f} | "
+                     f"{r['min_j']:.3f} ({r['min_j_t']:.2f}) | {r['pass_mm']:.3f} |")
+    lines += ["", "Checks:", ""]
+    by_mesh: dict[str, list] = {}
+    for r in rows:
+        by_mesh.setdefault(r["mesh"], []).append(r)
+    for mesh, rs in by_mesh.items():
+        rs = sorted(rs, key=lambda r: r["p_kpa"])
+        angles = [r["angle"] for r in rs]
+        mono = all(a < b for a, b in zip(angles, angles[1:]))
+        lines.append(f"- {mesh}: bending angle at the hold's end "
+                     + " < ".join(f"{a:.1f}" for a in angles) + " deg at "
+                     + " / ".join(f"{r['p_kpa']:g}" for r in rs)
+                     + f" kPa: {'increases' if mono else 'does not increase'} monotonically "
+                     "with pressure; no inverted element: "
+                     + ("yes" if all(r["min_j"] > 0 for r in rs) else "no")
+                     + "; deepest pass-through "
+                     + f"{max(r['pass_mm'] for r in rs):.3f} mm.")
+    for a in rows:
+        for b in rows:
+            if a is b or a["p_kpa"] != b["p_kpa"] or a["tets"] <= b["tets"]:
+                continue
+            d = float(np.linalg.norm(a["u_mm"] - b["u_mm"]) / np.linalg.norm(b["u_mm"]))
+            mag = float(np.linalg.norm(a["u_mm"]) / np.linalg.norm(b["u_mm"]) - 1.0)
+            lines.append(f"- {b['mesh']} -> {a['mesh']} at {a['p_kpa']:g} kPa: tip displacement "
+                         f"changes by {d:.2%} (|u| {np.linalg.norm(b['u_mm']):.2f} -> "
+                         f"{np.linalg.norm(a['u_mm']):.2f} mm, {mag:+.2%}; angle "
+                         f"{b['angle']:.1f} -> {a['angle']:.1f} deg): within "
+                         f"{TOLERANCE:.0%}: {'yes' if d <= TOLERANCE else 'no'}.")
+    body = "\n".join(lines)
+    print(body)
+    if not args.no_md:
+        validation_md.write_section(SECTION, body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
