@@ -139,11 +139,12 @@ def main(argv=None) -> int:
         rs = sorted(rs, key=lambda r: r["p_kpa"])
         angles = [r["angle"] for r in rs]
         mono = all(a < b for a, b in zip(angles, angles[1:]))
+        trend = (f"{'increases' if mono else 'does not increase'} monotonically with "
+                 "pressure" if len(rs) > 1 else "one pressure")
         lines.append(f"- {mesh}: bending angle at the hold's end "
-                     + " < ".join(f"{a:.1f}" for a in angles) + " deg at "
+                     + " / ".join(f"{a:.1f}" for a in angles) + " deg at "
                      + " / ".join(f"{r['p_kpa']:g}" for r in rs)
-                     + f" kPa: {'increases' if mono else 'does not increase'} monotonically "
-                     "with pressure; no inverted element: "
+                     + f" kPa: {trend}; no inverted element: "
                      + ("yes" if all(r["min_j"] > 0 for r in rs) else "no")
                      + "; deepest pass-through "
                      + f"{max(r['pass_mm'] for r in rs):.3f} mm.")
