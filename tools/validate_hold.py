@@ -26,6 +26,7 @@ Writes the section "Contact: the default finger at the end of a pressure hold".
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 import platform
 import sys
 import tomllib
@@ -40,7 +41,7 @@ from warpfinger.contact import ContactPenalty
 from warpfinger.mesher import build_mesh
 from warpfinger.model import build_model
 from warpfinger.reproduce import tip_motion
-from warpfinger.runs import load_case
+from warpfinger.runs import load_case, load_summary
 from warpfinger.scene import scene_from_dict
 from warpfinger.sensors import line_tangents
 
@@ -74,7 +75,8 @@ def check_case(path, window: float, stride: int) -> dict:
                  f"frames have {case['node_points_m'].shape[1]}")
     model = build_model(scene, mesh)
     contact = ContactPenalty.from_config(model, scene.contact)
-    k = hold_end(case)
+    complete = bool(case.arrays.get("complete", True))
+    k = hold_end(case) if complete else len(case.time) - 1
     time = case.time
     back = int(np.searchsorted(time, time[k] - window - 1e-9))
     tip = case.tip_displacement
@@ -86,10 +88,20 @@ def check_case(path, window: float, stride: int) -> dict:
     frames = sorted(set(range(0, k + 1, stride)) | {k})
     depth, _ = (deepest_pass_through(case, contact, model, frames) if contact is not None
                 else (float("nan"), -1))
-    p = float(np.asarray(case["pressure_pa"]).max()) / 1e3
+    peak = float(np.asarray(case["pressure_pa"]).max())
+    p = peak / 1e3
+    failure = None
+    if not complete:
+        summary = load_summary(Path(path).parent)
+        failure = summary.get("cases", {}).get(case.name, {}).get("failure", "incomplete")
+        p = float(case["level_pa"]) / 1e3
     return {"path": str(path), "case": case.name, "p_kpa": p, "t_end": float(time[k]),
+            "failure": failure, "p_last_kpa": float(np.asarray(case["pressure_pa"])[k].max()) / 1e3,
+            "volume_ratio": float(np.asarray(case["cavity_volume_m3"])[k].sum()
+                                  / np.asarray(case["cavity_volume_m3"])[0].sum()),
+            "stretch": float(np.asarray(case["peak_stretch"])[: k + 1].max()),
             "hold_s": float(time[k] - time[int(np.flatnonzero(
-                np.asarray(case["pressure_pa"]).max(axis=1) >= p * 1e3)[0])]),
+                np.asarray(case["pressure_pa"]).max(axis=1) >= peak)[0])]),
             "mesh": f"{scene.mesh.max_size * 1e3:g} mm / {scene.mesh.min_layers} layers",
             "tets": model.tet_count, "u_mm": u * 1e3, "angle": float(tip_angles(case)[k]),
             "moving": path_len / max(float(np.linalg.norm(u)), 1e-300),
@@ -103,6 +115,7 @@ def main(argv=None) -> int:
     ap.add_argument("--window", type=float, default=0.1,
                     help="end of the hold over which the tip's remaining motion is summed [s]")
     ap.add_argument("--stride", type=int, default=10, help="pass-through every N-th frame")
+    ap.add_argument("--note", default="", help="text appended under the checks")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -111,7 +124,7 @@ def main(argv=None) -> int:
         rows.append(check_case(path, args.window, args.stride))
         print(rows[-1], flush=True)
     lines = [
-        f"Command: `python tools/validate_hold.py {' '.join(argv if argv is not None else sys.argv[1:])}` "
+        f"Command: `python tools/validate_hold.py {' '.join(args.cases)}` "
         f"({platform.machine()}, {platform.system()}). Level cases of the default finger "
         "(contact on, the scene's explicit solver and damping), each at the last frame of its "
         "hold at the peak pressure. Tip from the settled state; angle of the bottom centre "
@@ -122,16 +135,24 @@ def main(argv=None) -> int:
         "",
         "| case file | mesh | tets | p [kPa] | hold [s] | tip dx [mm] | tip dz [mm] | |u| [mm] "
         "| angle [deg] | tip z turned back [mm] | still moving | min J (t [s]) | "
-        "pass-through [mm] |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "pass-through [mm] | cavity volume / settled | peak stretch |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         u = r["u_mm"]
+        hold = (f"{r['hold_s']:.2f}" if r["failure"] is None else
+                f"failed (last frame t = {r['t_end']:.2f} s, {r['p_last_kpa']:.1f} kPa)")
         lines.append(f"| {r['path']} | {r['mesh']} | {r['tets']:,} | {r['p_kpa']:.1f} | "
-                     f"{r['hold_s']:.2f} | {u[0]:+.2f} | {u[2]:+.2f} | {np.linalg.norm(u):.2f} | "
+                     f"{hold} | {u[0]:+.2f} | {u[2]:+.2f} | {np.linalg.norm(u):.2f} | "
                      f"{r['angle']:.1f} | {r['turn_back_mm']:.1f} | {r['moving']:.4f} | "
-                     f"{r['min_j']:.3f} ({r['min_j_t']:.2f}) | {r['pass_mm']:.3f} |")
+                     f"{r['min_j']:.3f} ({r['min_j_t']:.2f}) | {r['pass_mm']:.3f} | "
+                     f"{r['volume_ratio']:.1f} | {r['stretch']:.2f} |")
     lines += ["", "Checks:", ""]
+    for r in rows:
+        if r["failure"] is not None:
+            lines.append(f"- {r['path']} ({r['mesh']}, {r['p_kpa']:g} kPa): did not reach the "
+                         f"hold: {r['failure']}")
+    rows = [r for r in rows if r["failure"] is None]
     by_mesh: dict[str, list] = {}
     for r in rows:
         by_mesh.setdefault(r["mesh"], []).append(r)
@@ -159,6 +180,8 @@ def main(argv=None) -> int:
                          f"{np.linalg.norm(a['u_mm']):.2f} mm, {mag:+.2%}; angle "
                          f"{b['angle']:.1f} -> {a['angle']:.1f} deg): within "
                          f"{TOLERANCE:.0%}: {'yes' if d <= TOLERANCE else 'no'}.")
+    if args.note:
+        lines += ["", args.note]
     body = "\n".join(lines)
     print(body)
     if not args.no_md:
