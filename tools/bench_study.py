@@ -82,6 +82,7 @@ def main(argv=None) -> int:
     ap.add_argument("--time-log", type=Path, default=None)
     ap.add_argument("--stride", type=int, default=10, help="pass-through every N-th frame")
     ap.add_argument("--note", default="", help="text appended under the table")
+    ap.add_argument("--section", default=SECTION, help=f"BENCHMARKS.md section (default: {SECTION})")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -113,7 +114,7 @@ def main(argv=None) -> int:
         f", checked by `python tools/bench_study.py {' '.join(argv if argv is not None else sys.argv[1:])}` "
         f"({platform.machine()}, {platform.system()}, 2 cores; warpfinger "
         f"{summary.get('warpfinger_version')}, Warp {summary.get('warp_version')}, "
-        f"{summary.get('device')}). Default finger, {summary['tet_count']:,} tets "
+        f"{summary.get('device')}). The default finger, {summary['tet_count']:,} tets "
         f"({summary['node_count']:,} nodes), contact {'on' if contact is not None else 'off'}, "
         f"transient explicit solver (cfl_safety {solver_safety(scene)}); settled by "
         f"{summary['cases'][cases[0].name].get('equilibrium')} "
@@ -144,7 +145,7 @@ def main(argv=None) -> int:
     body = "\n".join(lines)
     print(body)
     if not args.no_md:
-        validation_md.write_section(SECTION, body, file="BENCHMARKS.md")
+        validation_md.write_section(args.section, body, file="BENCHMARKS.md")
     return 0
 
 

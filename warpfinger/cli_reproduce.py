@@ -18,8 +18,9 @@ def register(sub) -> None:
                     "DIR/run are reused when they come from the same scene and mesh.")
     p.add_argument("--out", default="runs/reproduce", metavar="DIR", help="output folder")
     p.add_argument("--quick", action="store_true",
-                   help="coarse mesh (6 mm grid, one element through the walls) and short "
-                        "schedules: a first look in a few minutes")
+                   help="coarse mesh (6 mm grid, one element through the walls), the same "
+                        "schedules: the whole study in minutes, every claim's verdict as on "
+                        "the default mesh (VALIDATION.md)")
     p.add_argument("--substrate", action="store_true",
                    help="also run the study with bend-sensor substrates "
                         "(--set substrate.enabled=true) into DIR/substrate and compare")

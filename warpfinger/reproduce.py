@@ -37,14 +37,13 @@ __all__ = ["ReproduceError", "QUICK_OVERRIDES", "LEVELS_KPA", "NOISE_CASES", "TA
 
 LEVELS_KPA = (4.0, 10.0, 19.0)
 """Hold pressures of the paper's simulations [kPa]."""
-QUICK_OVERRIDES = (
-    "mesh.max_size_mm=6", "mesh.min_layers=1",           # 5,892 tets, 2 mm cells
-    "pressure.ramp_s=0.1", "pressure.hold_s=0.05", "pressure.release_s=0.1",
-    "pressure.random.duration_s=0.5", "pressure.random.step_min_s=0.1",
-    "pressure.random.step_max_s=0.15", "pressure.random.ramp_s=0.05",
-)
-"""Scene overrides of ``--quick``: the coarse mesh and short schedules (same finger,
-material, contact and pressures)."""
+QUICK_OVERRIDES = ("mesh.max_size_mm=6", "mesh.min_layers=1")   # 5,892 tets, 2 mm cells
+"""Scene overrides of ``--quick``: the coarse mesh (same finger, material, contact,
+pressures and schedules). Against the default mesh its paper-protocol R^2 agree within 0.01
+in 10 of 12 (readout, target, pressure) and within 0.02 in all, and every claim's verdict
+is the same (VALIDATION.md, "Reproduce: quick against full"), at about a twentieth of the
+simulation time. Shorter schedules are not a cheaper preview: the finger then lags its
+load, and the readouts score a different motion."""
 SUBSTRATE_OVERRIDE = "substrate.enabled=true"
 SENSOR_KINDS = ("deflection", "bend")
 """The paper's simulation read deflections; its experiment, bend sensors."""
