@@ -43,7 +43,7 @@ from warpfinger.contact import ContactPenalty
 from warpfinger.scene import apply_override, scene_from_dict
 from warpfinger.mesher import build_mesh
 from warpfinger.model import build_model
-from warpfinger.runs import load_run
+from warpfinger.runs import load_case, load_run
 from warpfinger.solver_explicit import SolverExplicit
 
 SECTION = "Explicit solver: time step against the stability limit"
@@ -127,6 +127,10 @@ def main(argv=None) -> int:
     ap.add_argument("--compare", nargs=2, metavar=("RUN_A", "RUN_B"), default=None,
                     help="also compare the same cases of two runs of one scene at two "
                          "safeties: steps and largest tip difference")
+    ap.add_argument("--partial", nargs="*", default=[], metavar="CASE.partial.npz",
+                    help="also check the last frame of these failed cases (each with the "
+                         "solver of its own scene)")
+    ap.add_argument("--note", default="", help="text appended to the section")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
     wp.config.quiet = True
@@ -138,6 +142,11 @@ def main(argv=None) -> int:
         solver, model, label = setup(cases[0], args.set)
         meshes.append(f"{label} ({run})")
         check_run(args, cases, solver, model, label, rows, t0)
+    for path in args.partial:
+        case = load_case(path)
+        solver, model, label = setup(case, args.set)
+        meshes.append(f"{label} ({path}, a run that failed: its last frame)")
+        check_run(args, [case], solver, model, label, rows, t0, last=True)
     compared = compare(*args.compare) if args.compare else []
     if not args.no_md:
         write_md(args, meshes, rows, compared)
@@ -187,7 +196,7 @@ def setup(case, overrides):
     return solver, model, label
 
 
-def check_run(args, cases, solver, model, label, rows, t0) -> None:
+def check_run(args, cases, solver, model, label, rows, t0, last: bool = False) -> None:
     state, control = model.state(), model.control()
     # Free components: bit c of a node's fixed mask holds its component c.
     bits = np.asarray(model.fixed_mask_np, dtype=np.int64)[:, None] >> np.arange(3)
@@ -195,7 +204,10 @@ def check_run(args, cases, solver, model, label, rows, t0) -> None:
     mass = np.repeat(model.node_mass_np[:, None], 3, axis=1)[free]
     done: list[str] = []
     for case in cases:
-        for name, k in states_of(case, done):
+        states = states_of(case, done) if not last else [(
+            f"{case.name}, t = {case.time[-1]:.2f} s ({case['pressure_pa'][-1].max() / 1e3:.1f} "
+            "kPa), the last frame before a blow-up", len(case.time) - 1)]
+        for name, k in states:
             x = case["node_points_m"][k].astype(np.float64)
             if model.cavity_count:
                 control.set_pressure(case["pressure_pa"][k])
@@ -232,6 +244,7 @@ def _elastic_only(solver, state) -> float:
 def write_md(args, meshes, rows, compared) -> None:
     cmd = "python tools/validate_timestep.py " + " ".join(
         a for a in (f"--run {' '.join(args.run)}",
+                    f"--partial {' '.join(args.partial)}" if args.partial else "",
                     f"--cases {' '.join(args.cases)}" if args.cases else "",
                     *(f"--set {s}" for s in args.set),
                     f"--compare {' '.join(args.compare)}" if args.compare else "") if a)
@@ -260,9 +273,15 @@ def write_md(args, meshes, rows, compared) -> None:
                      f"{r['elastic_us']:.3f} | {r['limit_us']:.3f} | {r['rho']:.3f} | "
                      f"{r['safety']:g} | {r['at_safety']:.3f} | {r['below']:.3g} | "
                      f"{r['above']:.3g} |")
-    worst = max(rows, key=lambda r: r["at_safety"])
-    lines += ["", f"Largest dt / limit at the default safety: {worst['at_safety']:.3f} "
-              f"({worst['mesh']}, {worst['state']}; rho {worst['rho']:.3f})."]
+    study = [r for r in rows if "before a blow-up" not in r["state"]]
+    worst = max(study, key=lambda r: r["at_safety"])
+    lines += ["", f"Largest dt / limit at the default safety in the runs' states: "
+              f"{worst['at_safety']:.3f} ({worst['mesh']}, {worst['state']}; rho "
+              f"{worst['rho']:.3f})."]
+    for r in rows:
+        if r not in study:
+            lines.append(f"Failed run ({r['mesh']}, {r['state']}): dt / limit "
+                         f"{r['at_safety']:.3f} at the default safety (rho {r['rho']:.3f}).")
     if compared:
         lines += ["", f"The same cases at two safeties ({args.compare[0]} against "
                   f"{args.compare[1]}; a run's scene without the key ran at the default, "
@@ -275,6 +294,8 @@ def write_md(args, meshes, rows, compared) -> None:
             lines.append(f"| {c['case']} | {s} | {c['steps'][0]:,} / {c['steps'][1]:,} | "
                          f"{c['peak_mm']:.3f} | {c['diff_mm']:.4f} | "
                          f"{c['diff_mm'] / c['peak_mm']:.1e} |")
+    if args.note:
+        lines += ["", args.note]
     validation_md.write_section(SECTION, "\n".join(lines))
 
 

@@ -27,11 +27,17 @@ iteration on force differences, tools/validate_timestep.py and VALIDATION.md), 2
 is 0.89-0.98 times the estimate (with contact: ``limit_dt``) for the element option at
 rest and 1.17-1.31 for the nodal one; on the pressurised finger the nodal ratio mostly
 grows (the nodal volume averages the thin, stretched wall elements that set min l/c), to
-2.2 at 10 kPa on the default mesh, but on the coarse finger at 19 kPa, its elements the
-most flattened of all states measured, it falls to 1.006, the least measured. Hence the
-default safety (``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.75 of the limit in
-every state measured, and 0.5 for the element one, at most 0.56 at rest (the estimate
-alone, safety 1, would not be safe for the element option). ``advance`` refreshes it every
+2.2 at 10 kPa on the default mesh, but on the coarse finger at its 19 kPa peak, its
+elements the most flattened of the paper's states, it falls to 0.93. Hence the default
+safety (``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.81 of the limit in every
+state of the paper's study measured (0 to 19 kPa), and 0.5 for the element one, at most
+0.56 at rest (the estimate alone, safety 1, would not be safe for either). Beyond the study the
+estimate fails: ramping the default finger to 30 kPa, at 28.8 kPa (walls ballooned to a
+principal stretch of 8, elements compressed to J 0.06) 2 / omega_max is 0.53 times the
+estimate, and the run blows up at either safety (25 kPa at 0.75, 29 kPa at 0.5). What
+l_e / c_e leaves out there: the Yeoh W'' term of the tangent (about 4 W'' I1b, W'' =
+2 C20 + 6 C30 a, several times 2 W' at a stretch of 8) and the J^(-2/3) terms of the
+isochoric invariant, large in compressed elements. ``advance`` refreshes it every
 ``dt_refresh_steps`` steps: in 100 steps at dt about 1e-5 s even a strain rate of 100 /s
 changes an element's l_e / c_e by only about 10 %, inside the margin either default leaves.
 A load applied at once deforms faster (19 kPa at once on the coarse finger: the estimate
@@ -57,8 +63,9 @@ from warpfinger.smoothing import edge_domains
 
 DEFAULT_CFL = {"nodal": 0.75, "element": 0.5}
 """``cfl_safety`` when the config gives none, by volumetric scheme: the measured
-2 / omega_max is at least 1.0 (nodal, every state measured) and 0.89 (element, at rest)
-times the estimate, so these run at most at 0.75 and 0.56 of the limit (module docstring)."""
+2 / omega_max is at least 0.93 (nodal, every state of the paper's study measured) and 0.89
+(element, at rest) times the estimate, so these run at most at 0.81 and 0.56 of the limit
+there; not past about 24 kPa (module docstring)."""
 
 
 class SimulationError(WarpfingerError):
