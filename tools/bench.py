@@ -392,6 +392,8 @@ def markdown(info, rows, batch, studies, args) -> str:
     for b in batch:
         lines.append(f"| {b['batch']} | {b['tets']:,} | {b['rate'] / 1e6:.3g} | "
                      f"{b['rate'] / (b['tets'] / b['batch']):.0f} |")
+    if not studies:
+        return "\n".join(lines + ([""] + [args.note] if args.note else [])) + "\n"
     lines += ["", "### Paper study at the default resolution (3 levels + random schedule)", "",
               f"Measured: the settle in full, then the first {args.study_duration_s:g} s of "
               "every case through `simulate()` (all of `CaseRunner.run`: loads, steps, "
@@ -410,6 +412,8 @@ def markdown(info, rows, batch, studies, args) -> str:
         lines += ["", f"Peak resident memory: {res['rss_mib']:.0f} MiB for the process that "
                   f"settles and runs the cases, {res['worker_rss_mib']:.0f} MiB for the largest "
                   f"worker ({res['tets']:,} tets)."]
+    if args.note:
+        lines += ["", args.note]
     return "\n".join(lines) + "\n"
 
 
@@ -425,6 +429,7 @@ def main() -> None:
     p.add_argument("--quick", action="store_true", help="three smaller meshes, no contact")
     p.add_argument("--study-duration-s", type=float, default=0.01,
                    help="simulated time of each case measured in the paper study (0: skip)")
+    p.add_argument("--note", default="", help="text appended to the section")
     p.add_argument("--no-md", action="store_true", help="print only; leave BENCHMARKS.md")
     args = p.parse_args()
     wp.config.quiet = True
