@@ -3,8 +3,11 @@ Default PneuNet mesh at 10 kPa, the edge-smoothed and the element deviatoric str
 volume) and the element volume option, interleaved, median of ``--repeats`` runs; one
 device (a CPU launch runs on one core).
 
+With ``--kernels``: the cost of each launch of one step (the default scheme at 2 kPa),
+each recorded launch replayed ``--steps`` times.
+
 Usage: python tools/bench_solver_explicit.py [--device cpu] [--steps 300] [--repeats 3]
-       [--max-size-mm 3]
+       [--max-size-mm 3] [--kernels]
 """
 
 from __future__ import annotations
@@ -48,6 +51,42 @@ def bench(volumetric: str, deviatoric: str, device: str, steps: int,
             "rate": model.tet_count * steps / elapsed, "dt": dt}
 
 
+def kernels(device: str, steps: int, max_size_mm: float | None) -> None:
+    """Print the time of each launch of one step [ms], replayed ``steps`` times."""
+    overrides = [] if max_size_mm is None else [f"mesh.max_size_mm={max_size_mm}"]
+    scene = load_scene("pneunet", overrides)
+    model = build_model(scene, build_mesh(scene), device=device)
+    solver = SolverExplicit(model, scene.solver)
+    a, b, control = model.state(), model.state(), model.control()
+    control.set_pressure(2e3)
+    dt = solver.stable_dt(a)
+    for _ in range(20):
+        solver.step(a, b, control, dt)
+        a, b = b, a
+
+    def timed(run) -> float:
+        wp.synchronize_device(device)
+        start = time.perf_counter()
+        for _ in range(steps):
+            run()
+        wp.synchronize_device(device)
+        return (time.perf_counter() - start) / steps * 1e3
+
+    def step():
+        nonlocal a, b
+        solver.step(a, b, control, dt)
+        a, b = b, a
+
+    total = timed(step)
+    forces, integrate = solver._step_launches(a, b, control)
+    print(f"| launch | ms per step ({model.tet_count:,} tets, {model.node_count:,} nodes) |")
+    print("|---|---|")
+    for cmd in forces:
+        print(f"| {cmd.kernel.key} | {timed(cmd.launch):.3f} |")
+    print(f"| {integrate.kernel.key} | {timed(integrate.launch):.3f} |")
+    print(f"| whole step (`SolverExplicit.step`) | {total:.3f} |")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -56,8 +95,12 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--max-size-mm", type=float, default=None,
                    help="mesh size (default: the scene's)")
+    p.add_argument("--kernels", action="store_true", help="time each launch of one step")
     args = p.parse_args()
     wp.config.quiet = True
+    if args.kernels:
+        kernels(args.device, args.steps, args.max_size_mm)
+        return
     combos = [("nodal", "edge"), ("nodal", "element"), ("element", "edge")]
     runs = {c: [] for c in combos}
     for _ in range(args.repeats):

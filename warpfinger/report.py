@@ -220,7 +220,7 @@ def _setup(summary: dict) -> list[str]:
                       for c in sc["cases"])
     reused = ", ".join(sc["reused"]) or "none"
     return [
-        f"Command: `{summary['command']}`" + (" (quick: coarse mesh, short schedules)"
+        f"Command: `{summary['command']}`" + (" (quick: the coarse mesh, the same schedules)"
                                               if summary["quick"] else ""),
         "",
         f"- Finger: the default PneuNet (GEOMETRY.md), {sc['tet_count']:,} tets / "
