@@ -120,6 +120,25 @@ def yeoh_shear_tangent(F: wp.mat33, c10: float, c20: float, c30: float) -> float
     return wp.max(2.0 * (c10 + a * (2.0 * c20 + 3.0 * c30 * a)), 0.0)
 
 
+@wp.func
+def yeoh_gradient_modulus(F: wp.mat33, c20: float, c30: float) -> float:
+    """W''(I1b) |dI1b/dF|^2 [Pa]: the largest eigenvalue of the W'' part of the Yeoh tangent.
+
+    With W_dev(I1b), dP/dF = W' d2I1b/dF2 + W'' g (x) g, g = dI1b/dF =
+    J^(-2/3) (2 F - (2/3) I1 F^-T); the rank-one term has the eigenvalue W'' |g|^2,
+    W'' = 2 C20 + 6 C30 a, a = I1b - 3. g vanishes at rest and grows with stretch and with
+    compression (through F^-T), where it exceeds the tangent shear modulus 2 W' several
+    times. Clamped at zero.
+    """
+    J = wp.max(wp.determinant(F), 1.0e-6)
+    Jm = wp.pow(J, -2.0 / 3.0)
+    I1 = wp.ddot(F, F)
+    a = Jm * I1 - 3.0
+    w2 = wp.max(2.0 * c20 + 6.0 * c30 * a, 0.0)
+    g = Jm * (2.0 * F - (2.0 / 3.0) * I1 * wp.transpose(wp.inverse(F)))
+    return w2 * wp.ddot(g, g)
+
+
 # --- Forces ----------------------------------------------------------------------------
 
 
@@ -619,12 +638,18 @@ def stable_dt_kernel(
     density: float,
     dt_min: wp.array(dtype=float),
 ):
-    """dt_min[0] = min_e l_e / c_e [s] (CFL estimate of the current configuration).
+    """dt_min[0] = min_e dt_e [s] (CFL estimate of the current configuration).
 
-    l_e is the element's smallest altitude, 3 v / A_max = det(Ds) / max_f |2 A_f|, and
-    c_e = sqrt((K + 4/3 mu_eff) / rho) its dilatational wave speed with the Yeoh
-    tangent shear modulus mu_eff at the current I1b. Inverted or degenerate elements
-    are skipped (``check`` reports them). ``dt_min`` must hold a large value on entry.
+    dt_e^-2 = (c_e / l_e)^2 + W'' |g|^2 / (rho h_e^2): l_e is the element's smallest
+    altitude now, 3 v / A_max = det(Ds) / max_f |2 A_f|, c_e = sqrt((K + 4/3 mu_eff) / rho)
+    its dilatational wave speed with the Yeoh tangent shear modulus mu_eff at the current
+    I1b; the second term adds the rank-one W'' part of the tangent
+    (``yeoh_gradient_modulus``, a reference-configuration modulus, so over the rest
+    altitude h_e = 1 / max_a |grad lambda_a|, the rows of Dm^-1 and minus their sum).
+    It is zero at rest and sets the step only in walls ballooned and compressed far past
+    the paper's pressures (VALIDATION.md, "Explicit solver: time step against the stability
+    limit"). Inverted or degenerate elements are skipped (``check`` reports them).
+    ``dt_min`` must hold a large value on entry.
     """
     e = wp.tid()
     Ds = tet_edges(x, tets[e, 0], tets[e, 1], tets[e, 2], tets[e, 3])
@@ -635,9 +660,18 @@ def stable_dt_kernel(
     area2 = wp.max(wp.max(wp.length(wp.cross(e1, e2)), wp.length(wp.cross(e2, e3))),
                    wp.max(wp.length(wp.cross(e3, e1)), wp.length(wp.cross(e2 - e1, e3 - e1))))
     if v6 > 0.0 and area2 > 0.0:
-        mu = yeoh_shear_tangent(Ds * dm_inv[e], c10, c20, c30)
+        B = dm_inv[e]
+        F = Ds * B
+        mu = yeoh_shear_tangent(F, c10, c20, c30)
         c = wp.sqrt((bulk + (4.0 / 3.0) * mu) / density)
-        wp.atomic_min(dt_min, 0, (v6 / area2) / c)
+        l = v6 / area2
+        r1 = wp.vec3(B[0, 0], B[0, 1], B[0, 2])
+        r2 = wp.vec3(B[1, 0], B[1, 1], B[1, 2])
+        r3 = wp.vec3(B[2, 0], B[2, 1], B[2, 2])
+        grad2 = wp.max(wp.max(wp.dot(r1, r1), wp.dot(r2, r2)),
+                       wp.max(wp.dot(r3, r3), wp.length_sq(r1 + r2 + r3)))
+        rate2 = (c * c) / (l * l) + yeoh_gradient_modulus(F, c20, c30) * grad2 / density
+        wp.atomic_min(dt_min, 0, 1.0 / wp.sqrt(rate2))
 
 
 @wp.kernel

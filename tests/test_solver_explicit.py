@@ -278,8 +278,11 @@ def test_stable_dt_follows_the_deformation():
     # dt(s X) = s dt(X).
     state.set_positions(0.5 * model.rest_positions_np)
     assert solver.stable_dt(state) == pytest.approx(0.5 * dt0, rel=20 * U32)
-    # Isochoric stretch F = diag(l, 1/sqrt l, 1/sqrt l): altitudes change and the
-    # tangent shear modulus rises with I1b; the estimate must follow both.
+    # Uniform scaling leaves dI1b/dF = J^(-2/3) (2 F - (2/3) I1 F^-T) zero (F = s I), so the
+    # W'' term of the estimate vanishes there. Isochoric stretch F = diag(l, 1/sqrt l,
+    # 1/sqrt l): altitudes change, the tangent shear modulus rises with I1b and the W''
+    # term appears; the estimate must follow all three:
+    # dt_e^-2 = (c / l_e)^2 + W'' |g|^2 max_a |grad lambda_a|^2 / rho (rest gradients).
     l = 2.0
     F = np.diag([l, l**-0.5, l**-0.5])
     state.set_positions(model.rest_positions_np @ F.T)
@@ -293,7 +296,16 @@ def test_stable_dt_follows_the_deformation():
     m = scene.material
     a = l**2 + 2 / l - 3
     mu = 2 * (m.c10 + 2 * m.c20 * a + 3 * m.c30 * a**2)
-    expected = solver.cfl_safety * altitude.min() / math.sqrt((m.bulk + 4 / 3 * mu) / m.density)
+    c2 = (m.bulk + 4 / 3 * mu) / m.density
+    g = 2 * F - (2 / 3) * (l**2 + 2 / l) * np.linalg.inv(F).T
+    w2g2 = (2 * m.c20 + 6 * m.c30 * a) * np.sum(g * g)
+    rest = model.rest_positions_np
+    dm = np.transpose(rest[tets[:, 1:]] - rest[tets[:, :1]], (0, 2, 1))   # edges as columns
+    grad = np.linalg.inv(dm)   # its rows: grad lambda_1..3
+    grad = np.concatenate([grad, -grad.sum(axis=1, keepdims=True)], axis=1)
+    grad2 = np.max(np.sum(grad * grad, axis=2), axis=1)
+    expected = solver.cfl_safety * np.min(1 / np.sqrt(c2 / altitude**2 + w2g2 * grad2 / m.density))
+    assert w2g2 > 0.1 * mu   # the term matters at this stretch
     assert solver.stable_dt(state) == pytest.approx(expected, rel=1e-5)
 
 

@@ -1,16 +1,17 @@
 """Which elements set the explicit solver's time step, and what selective mass scaling
 would cost to lift it.
 
-The step estimate is min_e l_e / c_e (``SolverExplicit.stable_dt``: smallest altitude l_e
-of tet e over its dilatational wave speed c_e = sqrt((K + 4/3 mu_eff) / rho) with the
-Yeoh tangent shear modulus at its current I1b). At states of a run (the settled finger,
-each case's peak-pressure frame) this tool computes every element's l_e / c_e (NumPy, the
-same formula; its minimum is checked against the solver's own estimate) and reports
+The step estimate is min_e dt_e (``SolverExplicit.stable_dt``: mostly the smallest altitude
+l_e of tet e over its dilatational wave speed c_e = sqrt((K + 4/3 mu_eff) / rho) with the
+Yeoh tangent shear modulus at its current I1b, plus the rank-one W'' part of the tangent,
+``kernels.fem.stable_dt_kernel``). At states of a run (the settled finger, each case's
+peak-pressure frame) this tool computes every element's dt_e (NumPy, the same formula;
+its minimum is checked against the solver's own estimate) and reports
 
-- how much of the body lies close to the limit: the tets and the mass whose l_e / c_e is
+- how much of the body lies close to the limit: the tets and the mass whose dt_e is
   below a target step T;
 - the mass selective scaling would add to run at T: an element's density scaled by
-  (T / (l_e / c_e))^2 where that exceeds 1 lowers c_e to l_e / T, so the added mass is
+  (T / dt_e)^2 where that exceeds 1 raises its dt_e to T, so the added mass is
   sum_e m_e ((T / dt_e)^2 - 1) over those elements (the rule of explicit codes' "mass
   scaling to a target step"; lumped masses only gain from their neighbours' share, so
   this is what the estimate needs, not more);
@@ -44,7 +45,8 @@ SECTION = "Explicit solver: which elements set the step"
 
 
 def element_steps(model, x: np.ndarray, dm_inv: np.ndarray):
-    """(l_e / c_e [s], l_e [m]) of every tet at positions x [m] (the stable_dt formula)."""
+    """(dt_e [s], l_e [m]) of every tet at positions x [m]: the formula of
+    ``kernels.fem.stable_dt_kernel``, dt_e^-2 = (c_e / l_e)^2 + W'' |dI1b/dF|^2 / (rho h_e^2)."""
     tets = model.mesh.tets
     e = [x[tets[:, i]] - x[tets[:, 0]] for i in (1, 2, 3)]
     v6 = np.linalg.det(np.stack(e, axis=-1))
@@ -57,7 +59,14 @@ def element_steps(model, x: np.ndarray, dm_inv: np.ndarray):
     mu = 2.0 * (model.c10 + 2.0 * model.c20 * a + 3.0 * model.c30 * a * a)
     c = np.sqrt((model.bulk + 4.0 / 3.0 * mu) / model.density)
     height = np.where(v6 > 0, v6 / np.maximum(area2, 1e-300), np.inf)
-    return height / c, height
+    w2 = np.maximum(2.0 * model.c20 + 6.0 * model.c30 * a, 0.0)
+    Jm = np.cbrt(np.maximum(J, 1e-6)) ** -2
+    g = Jm[:, None, None] * (2.0 * F - (2.0 / 3.0) * np.einsum("eij,eij->e", F, F)[:, None, None]
+                             * np.transpose(np.linalg.inv(F), (0, 2, 1)))
+    rows = np.concatenate([dm_inv, -dm_inv.sum(axis=1, keepdims=True)], axis=1)
+    grad2 = np.max(np.einsum("eaj,eaj->ea", rows, rows), axis=1)
+    rate2 = (c / height) ** 2 + w2 * np.einsum("eij,eij->e", g, g) * grad2 / model.density
+    return np.where(v6 > 0, 1.0 / np.sqrt(rate2), np.inf), height
 
 
 def setup(case):
@@ -140,7 +149,7 @@ def write_md(args, meshes, rows, targets) -> None:
     lines = [
         f"Command: `{cmd}` ({platform.machine()}, {platform.system()}). Runs: "
         + "; ".join(meshes) + ". States: frames of the runs (nodes as written); "
-        "dt_e = l_e / c_e of every element (the stable-step estimate before the safety "
+        "dt_e of every element (the stable-step estimate before the safety "
         "factor; its minimum equals the solver's `stable_dt / cfl_safety` without contact, "
         "the column 'solver').",
         "",

@@ -20,9 +20,11 @@ the high modes ringing at about 1e-8 m, 1e-4 m/s (measured). Irrelevant at kPa l
 it is why :meth:`SolverExplicit.relax` does not rely on the max-norm residual alone.
 
 Time step: symplectic Euler is stable for dt < 2 / omega_max. ``stable_dt`` estimates it
-as ``cfl_safety * min_e l_e / c_e`` from the *current* configuration (smallest altitude
-l_e, dilatational wave speed with the Yeoh tangent shear modulus at the current I1b), so
-it follows the body as elements stretch or flatten. Measured (power and Arnoldi
+as ``cfl_safety * min_e dt_e`` from the *current* configuration, dt_e^-2 = (c_e / l_e)^2 +
+W'' |dI1b/dF|^2 / (rho h_e^2) (smallest altitude l_e now and h_e at rest, dilatational wave
+speed with the Yeoh tangent shear modulus at the current I1b, and the rank-one W'' part of
+the tangent, ``kernels.fem.stable_dt_kernel``), so it follows the body as elements stretch
+or flatten. Measured (power and Arnoldi
 iteration on force differences, tools/validate_timestep.py and VALIDATION.md), 2 / omega_max
 is 0.89-0.98 times the estimate (with contact: ``limit_dt``) for the element option at
 rest and 1.17-1.31 for the nodal one; on the pressurised finger the nodal ratio mostly
@@ -31,13 +33,13 @@ grows (the nodal volume averages the thin, stretched wall elements that set min 
 elements the most flattened of the paper's states, it falls to 0.93. Hence the default
 safety (``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.81 of the limit in every
 state of the paper's study measured (0 to 19 kPa), and 0.5 for the element one, at most
-0.56 at rest (the estimate alone, safety 1, would not be safe for either). Beyond the study the
-estimate fails: ramping the default finger to 30 kPa, at 28.8 kPa (walls ballooned to a
-principal stretch of 8, elements compressed to J 0.06) 2 / omega_max is 0.53 times the
-estimate, and the run blows up at either safety (25 kPa at 0.75, 29 kPa at 0.5). What
-l_e / c_e leaves out there: the Yeoh W'' term of the tangent (about 4 W'' I1b, W'' =
-2 C20 + 6 C30 a, several times 2 W' at a stretch of 8) and the J^(-2/3) terms of the
-isochoric invariant, large in compressed elements. ``advance`` refreshes it every
+0.56 at rest (the estimate alone, safety 1, would not be safe for either). The W'' term is zero at rest and
+small within the study; it was added for states past it: ramping the default finger to
+30 kPa, at 28.8 kPa (walls ballooned to a principal stretch of 8, elements compressed to
+J 0.06) 2 / omega_max was 0.53 times l_e / c_e alone, and that ramp blew up at either
+safety (25 kPa at 0.75, 29 kPa at 0.5); with the term the estimate there is the limit
+itself (ratio 1.0), and where the ratios above were measured without it, the estimate
+only fell. ``advance`` refreshes it every
 ``dt_refresh_steps`` steps: in 100 steps at dt about 1e-5 s even a strain rate of 100 /s
 changes an element's l_e / c_e by only about 10 %, inside the margin either default leaves.
 A load applied at once deforms faster (19 kPa at once on the coarse finger: the estimate
