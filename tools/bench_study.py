@@ -111,7 +111,7 @@ def main(argv=None) -> int:
     total_steps = sum(r["steps"] for r in rows)
     lines = [
         f"Command: `{summary['command'] if isinstance(summary.get('command'), str) else 'warpfinger reproduce'}`"
-        f", checked by `python tools/bench_study.py {' '.join(argv if argv is not None else sys.argv[1:])}` "
+        f", checked by `python tools/bench_study.py {shown_args(argv)}` "
         f"({platform.machine()}, {platform.system()}, 2 cores; warpfinger "
         f"{summary.get('warpfinger_version')}, Warp {summary.get('warp_version')}, "
         f"{summary.get('device')}). The default finger, {summary['tet_count']:,} tets "
@@ -147,6 +147,17 @@ def main(argv=None) -> int:
     if not args.no_md:
         validation_md.write_section(args.section, body, file="BENCHMARKS.md")
     return 0
+
+
+def shown_args(argv) -> str:
+    """The command line as written in the section: options quoted, --note left out."""
+    import shlex
+
+    args = list(argv if argv is not None else sys.argv[1:])
+    if "--note" in args:
+        i = args.index("--note")
+        del args[i:i + 2]
+    return " ".join(shlex.quote(a) for a in args)
 
 
 def jobs_text(command: str) -> str:

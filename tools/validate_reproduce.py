@@ -77,7 +77,10 @@ def main(argv=None) -> int:
         claims.append(f"| {a['id']} | {a['status']}: {a['measured']} | "
                       f"{b['status']}: {b['measured']} |")
     sq, sf = quick["scene"], full["scene"]
-    command = "python tools/validate_reproduce.py " + " ".join(sys.argv[1:])
+    shown = list(sys.argv[1:])
+    if "--note" in shown:
+        del shown[shown.index("--note"):shown.index("--note") + 2]
+    command = "python tools/validate_reproduce.py " + " ".join(shown)
 
     def described(sc, layers):
         return (f"{sc['tet_count']:,} tets, {sc['max_size_mm']:g} mm grid, {sc['min_layers']} "

@@ -135,7 +135,7 @@ def run_rows(run, cases, targets, rows) -> str:
             added = (mass[below] * ((T / dt[below]) ** 2 - 1.0)).sum()
             row["cols"].append((below.sum(), mass[below].sum() / total, added / total))
         rows.append(row)
-        print(f"{label}, {name}: min l/c {row['min_us']:.3f} us (solver "
+        print(f"{label}, {name}: min dt_e {row['min_us']:.3f} us (solver "
               f"{row['solver_us']:.3f}); within 2x of it {row['near_mass']:.1%} of the mass, "
               + "; ".join(f"T {t * 1e6:g} us: {n} tets, {m:.1%} of the mass, adds {a:.1%}"
                           for t, (n, m, a) in zip(targets, row["cols"])), flush=True)

@@ -24,22 +24,20 @@ as ``cfl_safety * min_e dt_e`` from the *current* configuration, dt_e^-2 = (c_e 
 W'' |dI1b/dF|^2 / (rho h_e^2) (smallest altitude l_e now and h_e at rest, dilatational wave
 speed with the Yeoh tangent shear modulus at the current I1b, and the rank-one W'' part of
 the tangent, ``kernels.fem.stable_dt_kernel``), so it follows the body as elements stretch
-or flatten. Measured (power and Arnoldi
-iteration on force differences, tools/validate_timestep.py and VALIDATION.md), 2 / omega_max
-is 0.89-0.98 times the estimate (with contact: ``limit_dt``) for the element option at
-rest and 1.17-1.31 for the nodal one; on the pressurised finger the nodal ratio mostly
-grows (the nodal volume averages the thin, stretched wall elements that set min l/c), to
-2.2 at 10 kPa on the default mesh, but on the coarse finger at its 19 kPa peak, its
-elements the most flattened of the paper's states, it falls to 0.93. Hence the default
-safety (``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.81 of the limit in every
-state of the paper's study measured (0 to 19 kPa), and 0.5 for the element one, at most
-0.56 at rest (the estimate alone, safety 1, would not be safe for either). The W'' term is zero at rest and
-small within the study; it was added for states past it: ramping the default finger to
-30 kPa, at 28.8 kPa (walls ballooned to a principal stretch of 8, elements compressed to
-J 0.06) 2 / omega_max was 0.53 times l_e / c_e alone, and that ramp blew up at either
-safety (25 kPa at 0.75, 29 kPa at 0.5); with the term the estimate there is the limit
-itself (ratio 1.0), and where the ratios above were measured without it, the estimate
-only fell. ``advance`` refreshes it every
+or flatten. Measured (Arnoldi iteration on force differences, tools/validate_timestep.py
+and VALIDATION.md), 2 / omega_max is 0.89-0.98 times the estimate (with contact:
+``limit_dt``) for the element option at rest and 1.17-1.31 for the nodal one; on the
+pressurised finger the nodal ratio mostly grows (the nodal volume averages the thin,
+stretched wall elements that set min l/c), to 2.2 at 10 kPa on the default mesh, and is
+1.12 at the least of the paper's states (the coarse finger at its 19 kPa peak). The W''
+term is zero at rest and small at low pressure; it takes over where walls balloon and
+elements are compressed: ramping the default finger to 30 kPa, at 28.8 kPa (principal
+stretch 8, J down to 0.06) 2 / omega_max was 0.53 times l_e / c_e alone, and that ramp
+blew up at either safety (25 kPa at 0.75, 29 kPa at 0.5); with the term the ratio there is
+1.008, and on the coarse finger at 19 kPa it rose from 0.82 (0.93 with contact) to 1.12.
+Hence the default safety (``DEFAULT_CFL``): 0.75 for the nodal scheme, at most 0.744 of the
+limit in every state measured, and 0.5 for the element one, at most 0.56 at rest (the
+estimate alone, safety 1, would not be safe for the element option). ``advance`` refreshes it every
 ``dt_refresh_steps`` steps: in 100 steps at dt about 1e-5 s even a strain rate of 100 /s
 changes an element's l_e / c_e by only about 10 %, inside the margin either default leaves.
 A load applied at once deforms faster (19 kPa at once on the coarse finger: the estimate
@@ -65,9 +63,9 @@ from warpfinger.smoothing import edge_domains
 
 DEFAULT_CFL = {"nodal": 0.75, "element": 0.5}
 """``cfl_safety`` when the config gives none, by volumetric scheme: the measured
-2 / omega_max is at least 0.93 (nodal, every state of the paper's study measured) and 0.89
-(element, at rest) times the estimate, so these run at most at 0.81 and 0.56 of the limit
-there; not past about 24 kPa (module docstring)."""
+2 / omega_max is at least 1.008 (nodal, every state measured, 28.8 kPa included) and 0.89
+(element, at rest) times the estimate, so these run at most at 0.744 and 0.56 of the limit
+(module docstring)."""
 
 
 class SimulationError(WarpfingerError):
