@@ -20,10 +20,11 @@ GPU alike, with the same result on both up to float rounding.
 
 Substep (``stable_dt``, ``frame_substeps``): the deviatoric constraint's gradient vanishes
 at rest (kernels/xpbd.py), so within the iteration it is an explicit force: the substep
-must resolve the shear waves. ``stable_dt`` is ``cfl_safety * min_e l_e / c_e`` with
-c_e = sqrt(4/3 mu_eff / rho), the explicit estimate without the bulk modulus (the volume
-term is implicit and sets no limit), so the step is sqrt((K + 4/3 mu) / (4/3 mu)) larger
-than the explicit solver's at the same safety: 6.2 for Ecoflex at nu = 0.49. Here
+must resolve the shear waves. ``stable_dt`` is ``cfl_safety`` times the explicit estimate
+without the bulk modulus (c_e = sqrt(4/3 mu_eff / rho), plus the same W'' term of the
+Yeoh tangent; the volume term is implicit and sets no limit), so at rest the step is
+sqrt((K + 4/3 mu) / (4/3 mu)) larger than the explicit solver's at the same safety: 6.2
+for Ecoflex at nu = 0.49. Here
 ``cfl_safety`` is the scene's ``xpbd_cfl`` (default 0.5), not the explicit solver's
 ``cfl_safety``: for XPBD it trades accuracy, not stability.
 ``frame_substeps`` takes the scene's ``xpbd_substeps`` per frame when given, else the
@@ -340,7 +341,7 @@ class SolverXPBD:
     # --- substeps and checks -----------------------------------------------------------
 
     def stable_dt(self, state: State) -> float:
-        """``cfl_safety * min_e l_e / c_e`` [s], c_e = sqrt(4/3 mu_eff / rho) (module docstring).
+        """``cfl_safety`` times the explicit estimate without K [s] (module docstring).
 
         Raises:
             SimulationError: if no element has positive volume.
