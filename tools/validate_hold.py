@@ -40,10 +40,9 @@ from bench_study import deepest_pass_through, min_volume_ratio
 from warpfinger.contact import ContactPenalty
 from warpfinger.mesher import build_mesh
 from warpfinger.model import build_model
-from warpfinger.reproduce import tip_motion
+from warpfinger.reproduce import tip_angles, tip_motion
 from warpfinger.runs import load_case, load_summary
 from warpfinger.scene import scene_from_dict
-from warpfinger.sensors import line_tangents
 
 SECTION = "Contact: the default finger at the end of a pressure hold"
 TOLERANCE = 0.03
@@ -55,15 +54,6 @@ def hold_end(case) -> int:
     """Index of the last frame at the case's peak pressure."""
     p = np.asarray(case["pressure_pa"], np.float64).max(axis=1)
     return int(np.flatnonzero(p >= p.max())[-1])
-
-
-def tip_angles(case) -> np.ndarray:
-    """Bending angle of the tip [deg] per frame, unwrapped, from the settled state."""
-    s = case["bottom_line_s_m"]
-    t = line_tangents(s, case["bottom_line_m"], s[-1:])[:, 0]
-    t0 = line_tangents(s, case["settled_bottom_line_m"], s[-1:])[0]
-    return (np.degrees(np.unwrap(np.arctan2(-t[:, 2], t[:, 0])))
-            - np.degrees(np.arctan2(-t0[2], t0[0])))
 
 
 def check_case(path, window: float, stride: int) -> dict:

@@ -305,6 +305,19 @@ def noise_study(cases) -> list[dict]:
 
 # --- Motion --------------------------------------------------------------------------------
 
+def tip_angles(case) -> np.ndarray:
+    """The tip's bending angle per frame [deg]: the direction of the bottom centre line at
+    the tip in the x-z plane, from +x toward -z, unwrapped over the frames and measured
+    from the settled state (0 straight, 180 curled back, beyond 360 a full turn)."""
+    from warpfinger.sensors import line_tangents
+
+    s = case["bottom_line_s_m"]
+    t = line_tangents(s, case["bottom_line_m"], s[-1:])[:, 0]
+    t0 = line_tangents(s, case["settled_bottom_line_m"], s[-1:])[0]
+    return (np.degrees(np.unwrap(np.arctan2(-t[:, 2], t[:, 0])))
+            - math.degrees(math.atan2(-t0[2], t0[0])))
+
+
 def tip_motion(case, clamp_length: float) -> dict:
     """How far the tip moved in a case: peak displacement [mm], the tip's bending angle,
     and the peak axial strain of the bottom face over the free length [k, L] [1].
@@ -318,16 +331,13 @@ def tip_motion(case, clamp_length: float) -> dict:
     A linear readout of bend angles, which grow with pressure, cannot follow such a
     reversing target.
     """
-    from warpfinger.sensors import axial_strain, line_tangents
+    from warpfinger.sensors import axial_strain
 
     s = case["bottom_line_s_m"]
     free = s[-1] - clamp_length
     strain = axial_strain(s, case["bottom_line_m"], [clamp_length + 0.5 * free], free,
                           reference=case["settled_bottom_line_m"])[:, 0]
-    t = line_tangents(s, case["bottom_line_m"], s[-1:])[:, 0]
-    t0 = line_tangents(s, case["settled_bottom_line_m"], s[-1:])[0]
-    angle = np.degrees(np.unwrap(np.arctan2(-t[:, 2], t[:, 0])))
-    angle -= math.degrees(math.atan2(-t0[2], t0[0]))
+    angle = tip_angles(case)
     d = case.tip_displacement * 1e3
     p = np.asarray(case["pressure_pa"]).max(axis=1)
     rising = p > 0
