@@ -23,21 +23,29 @@ from warpfinger.scene import load_scene
 from warpfinger.solver_explicit import SolverExplicit
 
 
-def bench(volumetric: str, deviatoric: str, device: str, steps: int,
-          max_size_mm: float | None) -> dict:
-    overrides = [f'solver.volumetric="{volumetric}"', f'solver.deviatoric="{deviatoric}"']
+def warmed_up(overrides, device: str, max_size_mm: float | None, pressure: float):
+    """The default finger's solver at ``pressure`` [Pa] after 20 steps (compiled, launches
+    recorded): (model, solver, state, other state, control, dt)."""
     if max_size_mm is not None:
-        overrides.append(f"mesh.max_size_mm={max_size_mm}")
+        overrides = [*overrides, f"mesh.max_size_mm={max_size_mm}"]
     scene = load_scene("pneunet", overrides)
     model = build_model(scene, build_mesh(scene), device=device)
     solver = SolverExplicit(model, scene.solver)
     a, b, control = model.state(), model.state(), model.control()
-    control.set_pressure(10e3)
+    control.set_pressure(pressure)
     dt = solver.stable_dt(a)
-    for _ in range(20):  # warm up: compile, record launches
+    for _ in range(20):
         solver.step(a, b, control, dt)
         a, b = b, a
     wp.synchronize_device(device)
+    return model, solver, a, b, control, dt
+
+
+def bench(volumetric: str, deviatoric: str, device: str, steps: int,
+          max_size_mm: float | None) -> dict:
+    model, solver, a, b, control, dt = warmed_up(
+        [f'solver.volumetric="{volumetric}"', f'solver.deviatoric="{deviatoric}"'],
+        device, max_size_mm, 10e3)
     start = time.perf_counter()
     for n in range(steps):
         if n % solver.dt_refresh_steps == 0:  # as SolverExplicit.advance does
@@ -53,16 +61,7 @@ def bench(volumetric: str, deviatoric: str, device: str, steps: int,
 
 def kernels(device: str, steps: int, max_size_mm: float | None) -> None:
     """Print the time of each launch of one step [ms], replayed ``steps`` times."""
-    overrides = [] if max_size_mm is None else [f"mesh.max_size_mm={max_size_mm}"]
-    scene = load_scene("pneunet", overrides)
-    model = build_model(scene, build_mesh(scene), device=device)
-    solver = SolverExplicit(model, scene.solver)
-    a, b, control = model.state(), model.state(), model.control()
-    control.set_pressure(2e3)
-    dt = solver.stable_dt(a)
-    for _ in range(20):
-        solver.step(a, b, control, dt)
-        a, b = b, a
+    model, solver, a, b, control, dt = warmed_up([], device, max_size_mm, 2e3)
 
     def timed(run) -> float:
         wp.synchronize_device(device)
