@@ -473,6 +473,36 @@ def test_check_reports_non_finite_and_runaway_nodes():
     solver.check(model.state(), 0, 0.0)  # the rest state passes
 
 
+
+def test_blow_up_names_where_it_began_from_the_last_check_that_passed():
+    """A check every 100 steps sees a blow-up after it has spread: the lowest numbered
+    non-finite node is then anywhere. The error also names the most compressed element of
+    the last state that passed a check, which is where the trouble was growing."""
+    scene, mesh, model, solver = box(10, 5, 5, 2.5, 2)
+    x = model.rest_positions_np.copy()
+    free = np.where(model.fixed_mask_np == 0)[0]
+    k = int(free[-1])                      # a high-numbered free node
+    star = np.where((mesh.tets == k).any(axis=1))[0]
+    centre = x[mesh.tets[star]].mean(axis=(0, 1))
+    x[k] += 0.3 * (centre - x[k])          # pushed into its star: J < 1 only there
+    good = model.state()
+    good.set_positions(x)
+    solver.check(good, step=100, time=1e-3)    # passes, and is remembered
+    bad = model.state()
+    y = x.copy()
+    y[:3] = np.nan                         # the spread: the lowest nodes non-finite
+    bad.set_positions(y)
+    with pytest.raises(SimulationError) as info:
+        solver.check(bad, step=200, time=2e-3)
+    err = info.value
+    assert err.node == 0                   # the lowest non-finite node, far from k
+    assert err.suspect in set(star)        # the last good state's most compressed element
+    xs = x[mesh.tets[err.suspect]]
+    J = np.linalg.det((xs[1:] - xs[0]).T) / 6 / model.tet_rest_volume_np[err.suspect]
+    assert J < 1.0
+    assert (f"at the last check that passed (step 100, t = 0.001 s) the most compressed "
+            f"element was {err.suspect} (J = {J:.4g}" in str(err))
+
 # --- Loads -------------------------------------------------------------------------------
 
 

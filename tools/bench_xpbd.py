@@ -13,6 +13,7 @@ Usage: python tools/bench_xpbd.py [--max-size-mm 6] [--layers 1] [--substeps 0 6
 from __future__ import annotations
 
 import argparse
+import math
 import platform
 import sys
 import time
@@ -42,10 +43,12 @@ def write_section(name: str, body: str) -> None:
 
 
 class _Config:
-    def __init__(self, base, iterations, substeps):
+    def __init__(self, base, iterations, substeps, cfl=None):
         for name in ("volumetric", "xpbd_cfl", "damping"):
             setattr(self, name, getattr(base, name))
         self.xpbd_iterations, self.xpbd_substeps = iterations, substeps
+        if cfl is not None:
+            self.xpbd_cfl = cfl
 
 
 def run(solver, model, probes, settled, schedule, frames, rate, substeps=None):
@@ -81,6 +84,9 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=2)
     p.add_argument("--substeps", type=int, nargs="+", default=[0, 64, 32, 16],
                    help="XPBD substeps per frame (0: automatic, SolverXPBD.frame_substeps)")
+    p.add_argument("--auto-cfl", type=float, nargs="+", default=None,
+                   help="xpbd_cfl of the automatic substep (--substeps 0), one run each; "
+                        "default the scene's")
     p.add_argument("--contact", choices=("on", "off"), default="on")
     p.add_argument("--device", default="cpu")
     p.add_argument("--section", default=SECTION,
@@ -113,20 +119,24 @@ def main(argv=None) -> int:
     failures = []
     print(f"explicit: {steps_ex} steps, {wall_ex:.1f} s, peak tip {peak * 1e3:.2f} mm",
           flush=True)
+    runs = []
     for n in args.substeps:
-        xs = SolverXPBD(model, _Config(scene.solver, args.iterations, n), contact=contact())
+        runs += [(n, c) for c in (args.auto_cfl or [None])] if n == 0 else [(n, None)]
+    for n, cfl in runs:
+        xs = SolverXPBD(model, _Config(scene.solver, args.iterations, n, cfl), contact=contact())
+        label = n or (f"auto, xpbd_cfl {xs.cfl_safety:g}" if args.auto_cfl else "auto")
         try:
             tips, wall, steps = run(xs, model, probes, settled, spec.schedule, frames, rate,
                                     substeps=n)
             err = float(np.linalg.norm(tips - ref, axis=1).max() / peak)
         except Exception as exc:  # a blow-up is a result here: report it
-            print(f"xpbd substeps {n}: {exc}", flush=True)
-            rows.append((f"XPBD, {args.iterations} it", n, 0, float("nan"), float("nan")))
-            failures.append((n, str(exc).split(". Hint")[0]))
+            print(f"xpbd substeps {label}: {exc}", flush=True)
+            rows.append((f"XPBD, {args.iterations} it", label, 0, float("nan"), float("nan")))
+            failures.append((label, str(exc).split(". Hint")[0]))
             continue
-        rows.append((f"XPBD, {args.iterations} it", n or f"auto ({steps // frames})", steps,
-                     wall, err))
-        print(f"xpbd substeps {n}: {steps} steps, {wall:.1f} s, max error {err:.4f}",
+        rows.append((f"XPBD, {args.iterations} it",
+                     n or f"{label} ({math.ceil(steps / frames)} mean)", steps, wall, err))
+        print(f"xpbd substeps {label}: {steps} steps, {wall:.1f} s, max error {err:.4f}",
               flush=True)
     cmd = "python tools/bench_xpbd.py " + " ".join(argv if argv is not None else sys.argv[1:])
     lines = [f"Command: `{cmd.strip()}`. Default finger, grid {args.max_size_mm:g} mm, "
@@ -142,7 +152,8 @@ def main(argv=None) -> int:
              "wall s | max tip error |", "|---|---|---|---|---|---|"]
     for name, n, steps, wall, err in rows:
         if not steps:
-            lines.append(f"| {name} | {n} | {sim / frames / n * 1e6:.1f} | failed | - | - |")
+            h = f"{sim / frames / n * 1e6:.1f}" if isinstance(n, int) else "-"
+            lines.append(f"| {name} | {n} | {h} | failed | - | - |")
             continue
         h = sim / steps * 1e6
         lines.append(f"| {name} | {n} | {h:.1f} | {wall:.1f} | {sim / wall:.4f} | "

@@ -56,9 +56,9 @@ def contact_of(scene, model):
     return ContactPenalty.from_config(model, scene.contact)
 
 
-def tips(solver, model, probes, pressures_pa) -> tuple[list, float]:
-    """Settle, then relax at each pressure in turn; tip displacement [m] from the settled
-    state at each, and the wall time [s]."""
+def tips(solver, model, probes, pressures_pa, max_steps=200_000) -> tuple[list, float]:
+    """Settle, then relax at each pressure in turn (at most ``max_steps`` steps each); tip
+    displacement [m] from the settled state at each, and the wall time [s]."""
     start = time.perf_counter()
     state, control = model.state(), model.control()
     result = solver.relax(state, control, tol=RELAX_TOL)
@@ -69,7 +69,7 @@ def tips(solver, model, probes, pressures_pa) -> tuple[list, float]:
     for k, p in enumerate(pressures_pa):
         control.set_pressure(p)
         try:
-            result = solver.relax(state, control, tol=RELAX_TOL)
+            result = solver.relax(state, control, tol=RELAX_TOL, max_steps=max_steps)
         except SimulationError as exc:  # a blow-up is a result: in the table, not a crash
             print(f"{p} Pa: {exc}", flush=True)
             name = type(solver).__name__
@@ -131,6 +131,8 @@ def main(argv=None) -> int:
     p.add_argument("--study-iterations", type=int, nargs="*", default=[1, 2, 4])
     p.add_argument("--cantilever-mm", type=float, default=4.0)
     p.add_argument("--cantilever-layers", type=int, default=2)
+    p.add_argument("--max-steps", type=int, default=200_000,
+                   help="step budget of each finger relaxation (either solver)")
     p.add_argument("--part", choices=("finger", "cantilever", "both"), default="both")
     p.add_argument("--no-md", action="store_true", help="print only")
     p.add_argument("--section", default="XPBD solver: finger tip against the explicit solver",
@@ -167,18 +169,19 @@ def main(argv=None) -> int:
     pa = [k * 1e3 for k in args.pressures_kpa]
     ex = SolverExplicit(model, scene.solver, contact=contact_of(scene, model),
                         deviatoric="element")
-    ref, t_ex = tips(ex, model, probes, pa)
+    ref, t_ex = tips(ex, model, probes, pa, args.max_steps)
     print(f"explicit {t_ex:.0f} s", [f"{r[2] * 1e3:.3f}" for r in ref], flush=True)
     xs = SolverXPBD(model, _Config(scene.solver, args.iterations),
                     contact=contact_of(scene, model))
-    got, t_x = tips(xs, model, probes, pa)
+    got, t_x = tips(xs, model, probes, pa, args.max_steps)
     print(f"xpbd {t_x:.0f} s", [f"{g[2] * 1e3:.3f}" for g in got], flush=True)
 
     study = []
     first = args.study_kpa == args.pressures_kpa[0]  # the first solve is a direct one
     ref_s = ref[:1] if first else tips(
         SolverExplicit(model, scene.solver, contact=contact_of(scene, model),
-                       deviatoric="element"), model, probes, [args.study_kpa * 1e3])[0]
+                       deviatoric="element"), model, probes, [args.study_kpa * 1e3],
+        args.max_steps)[0]
     runs = [(c, args.iterations) for c in args.study_cfl]
     runs += [(SolverXPBD.relax_cfl, n) for n in args.study_iterations if n != args.iterations]
     for cfl, n in runs:
@@ -187,7 +190,7 @@ def main(argv=None) -> int:
             continue
         solver = SolverXPBD(model, _Config(scene.solver, n), contact=contact_of(scene, model))
         solver.relax_cfl = cfl
-        tip, wall = tips(solver, model, probes, [args.study_kpa * 1e3])
+        tip, wall = tips(solver, model, probes, [args.study_kpa * 1e3], args.max_steps)
         study.append((cfl, n, tip[0], rel(tip[0], ref_s[0]), wall))
         print(f"cfl {cfl} it {n}: {tip[0][2] * 1e3:.3f} mm, {rel(tip[0], ref_s[0]):.4f}",
               flush=True)

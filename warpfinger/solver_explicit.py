@@ -76,12 +76,15 @@ class SimulationError(WarpfingerError):
         time: Simulated time [s] at that step.
         element: Index of the first offending tet, or None.
         node: Index of the first offending node, or None.
+        suspect: Where the failure most likely began: the most compressed tet of the last
+            state that passed the checks, or None (no check passed yet, or not a blow-up).
     """
 
     def __init__(self, message: str, *, step: int, time: float, element: int | None = None,
-                 node: int | None = None):
+                 node: int | None = None, suspect: int | None = None):
         super().__init__(message)
         self.step, self.time, self.element, self.node = step, time, element, node
+        self.suspect = suspect
 
 
 @dataclass(frozen=True)
@@ -181,6 +184,8 @@ class SolverExplicit:
         d = model.device
         self._dt_buf = wp.zeros(1, dtype=float, device=d)
         self._bad = wp.zeros(3, dtype=wp.int32, device=d)
+        self._last_good: wp.array | None = None  # positions at the last check passed
+        self._last_good_at = (0, 0.0)
         self._monitor = wp.zeros(6, dtype=float, device=d)
         self._scratch: State | None = None
         self._launch_cache: dict = {}
@@ -363,17 +368,19 @@ class SolverExplicit:
         bad_tet, bad_node, fast_node = (int(v) for v in self._bad.numpy())
         where = f"step {step}, t = {time:.6g} s"
         if bad_node < m.node_count:
+            suspect, before = self._last_good_report()
             raise SimulationError(
-                f"{where}: node {bad_node} has a non-finite position or velocity. Hint: the "
-                "time step is above the stability limit; lower solver.cfl_safety or use "
-                "stable_dt()", step=step, time=time, node=bad_node)
+                f"{where}: node {bad_node} has a non-finite position or velocity{before}. "
+                "Hint: the time step is above the stability limit; lower solver.cfl_safety "
+                "or use stable_dt()", step=step, time=time, node=bad_node, suspect=suspect)
         if bad_tet < m.tet_count:
             J = self._tet_volume_ratio(state, bad_tet)
+            suspect, before = self._last_good_report()
             raise SimulationError(
-                f"{where}: element {bad_tet} inverted (J = {J:.4g}). Hint: the load is too "
-                "high for this mesh or the step too large; lower the pressure or "
+                f"{where}: element {bad_tet} inverted (J = {J:.4g}){before}. Hint: the load "
+                "is too high for this mesh or the step too large; lower the pressure or "
                 "solver.cfl_safety, raise solver.damping_per_s, or refine the mesh near "
-                "the element", step=step, time=time, element=bad_tet)
+                "the element", step=step, time=time, element=bad_tet, suspect=suspect)
         if fast_node < m.node_count:
             speed = float(np.linalg.norm(state.particle_qd.numpy()[fast_node]))
             raise SimulationError(
@@ -381,6 +388,32 @@ class SolverExplicit:
                 f"{self.max_speed:.4g} m/s (the material's wave speed). Hint: the solution "
                 "is unstable; lower solver.cfl_safety or raise solver.damping_per_s",
                 step=step, time=time, node=fast_node)
+        # Passed: kept so that a later failure can say where the trouble began.
+        if self._last_good is None:
+            self._last_good = wp.empty_like(state.particle_q)
+        wp.copy(self._last_good, state.particle_q)
+        self._last_good_at = (step, time)
+
+    def _last_good_report(self) -> tuple[int | None, str]:
+        """The most compressed element of the last state that passed :meth:`check`, and a
+        clause naming it for the error message ("" when none passed yet).
+
+        A check every ``check_steps`` can find a blow-up after it has spread: the lowest
+        numbered non-finite node or inverted element is then anywhere in the spread region,
+        not where it began. The smallest volume ratio of the last good state points there
+        (tests/test_solver_explicit.py: a single element crushed by a kick).
+        """
+        if self._last_good is None:
+            return None, ""
+        m = self.model
+        x = self._last_good.numpy().astype(np.float64)[m.mesh.tets]
+        J = np.linalg.det(x[:, 1:] - x[:, :1]) / 6.0 / m.tet_rest_volume_np
+        e = int(np.argmin(J))
+        step, time = self._last_good_at
+        centre = x[e].mean(axis=0) * 1e3
+        return e, (f"; at the last check that passed (step {step}, t = {time:.6g} s) the "
+                   f"most compressed element was {e} (J = {J[e]:.4g}, centre "
+                   f"({centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}) mm)")
 
     def _tet_volume_ratio(self, state: State, e: int) -> float:
         x = state.positions()[self.model.mesh.tets[e]]

@@ -437,8 +437,10 @@ class SolverXPBD:
 
         The explicit solver's dynamic relaxation (:meth:`SolverExplicit.relax`) with XPBD
         substeps of ``relax_cfl`` times the shear-wave limit as the integrator (the fixed
-        point's O(h^2) offset, not stability, sets it), and three changes that its
-        stopping test needs with this integrator:
+        point's O(h^2) offset, not stability, sets it; refreshed every
+        ``dt_refresh_steps`` of the explicit solver, as there, so that it follows walls
+        that balloon), and three changes that its stopping test needs with this
+        integrator:
 
         - The force is the XPBD map's, r = M (Phi(x) - x) / h^2 (:meth:`_map_force`, one
           extra substep per monitor), not the energy's: at XPBD's fixed point the true
@@ -541,6 +543,11 @@ class SolverXPBD:
                     window_start, window_length, worst = time, 1.0 / omega, 0.0
             if steps % check_steps == 0:
                 self.check(cur, steps, time)
+            if steps % self.forces.dt_refresh_steps == 0:
+                # The substep follows the body as the explicit relaxation's does: walls that
+                # balloon under a load applied at once shorten it (the W'' term), and a
+                # substep fixed at the start state inverted elements at 19 kPa.
+                dt = self.relax_cfl / self.cfl_safety * self.stable_dt(cur)
         if cur is not state:
             state.assign(cur)
         state.particle_qd.zero_()
