@@ -56,6 +56,34 @@ def hold_end(case) -> int:
     return int(np.flatnonzero(p >= p.max())[-1])
 
 
+def deepest_vertex(case, contact, model, frame: int) -> str:
+    """Where the pass-through of ``frame`` lies: the rest positions [mm] of the vertices that
+    passed (up to ten, deepest first), the rest normals of the deepest one's triangles
+    (which feature of the body it is on), and how far the solid covering it reaches along
+    its outward normal (``ContactPenalty.pass_through`` probed at larger offsets)."""
+    state = model.state()
+    state.set_positions(case["node_points_m"][frame].astype(np.float64))
+    depth = contact.pass_through(state)
+    passed = np.flatnonzero(depth > 0.0)
+    passed = passed[np.argsort(depth[passed])[::-1]]
+    s = int(passed[0])
+    rest = model.rest_positions_np[contact.surface_nodes] * 1e3
+    faces = contact.surface_tris[(contact.surface_tris == s).any(axis=1)]
+    p = rest[faces]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    n = np.unique(np.round(n / np.linalg.norm(n, axis=1, keepdims=True), 2), axis=0)
+    normals = ", ".join("(" + ", ".join(f"{c:+.2g}" for c in v) + ")" for v in n)
+    covered = [o for o in (0.25, 0.5, 1.0, 2.0)
+               if contact.pass_through(state, offset=o * 1e-3)[s] > 0.0]
+    reach = (f"still inside at {max(covered):g} mm" if covered else "outside at 0.25 mm")
+    where = "; ".join(f"({r[0]:.1f}, {r[1]:.1f}, {r[2]:.1f}) {depth[v] * 1e3:.3f}"
+                      for v, r in zip(passed[:10], rest[passed[:10]]))
+    return (f"t = {case.time[frame]:.2f} s, {len(passed)} vertices passed; rest position "
+            f"[mm] and depth [mm] of each: {where}{' ...' if len(passed) > 10 else ''}; "
+            f"the deepest one's triangles have the rest normals {normals}; along its "
+            f"current outward normal it is {reach}")
+
+
 def check_case(path, window: float, stride: int) -> dict:
     case = load_case(path)
     scene = scene_from_dict(tomllib.loads(str(case["scene_toml"])), name=case.name)
@@ -76,8 +104,9 @@ def check_case(path, window: float, stride: int) -> dict:
     upto.arrays["node_points_m"] = case["node_points_m"][: k + 1]
     j, j_at = min_volume_ratio(upto)
     frames = sorted(set(range(0, k + 1, stride)) | {k})
-    depth, _ = (deepest_pass_through(case, contact, model, frames) if contact is not None
-                else (float("nan"), -1))
+    depth, at = (deepest_pass_through(case, contact, model, frames) if contact is not None
+                 else (float("nan"), -1))
+    where = deepest_vertex(case, contact, model, at) if depth > 0.0 else ""
     peak = float(np.asarray(case["pressure_pa"]).max())
     p = peak / 1e3
     failure = None
@@ -96,6 +125,7 @@ def check_case(path, window: float, stride: int) -> dict:
             "tets": model.tet_count, "u_mm": u * 1e3, "angle": float(tip_angles(case)[k]),
             "moving": path_len / max(float(np.linalg.norm(u)), 1e-300),
             "min_j": j, "min_j_t": float(time[j_at]), "pass_mm": depth * 1e3,
+            "pass_where": where,
             "turn_back_mm": tip_motion(case, scene.clamp.length)["dz_turn_back_mm"]}
 
 
@@ -159,6 +189,9 @@ def main(argv=None) -> int:
                      + ("yes" if all(r["min_j"] > 0 for r in rs) else "no")
                      + "; deepest pass-through "
                      + f"{max(r['pass_mm'] for r in rs):.3f} mm.")
+        for r in rs:
+            if r["pass_where"]:
+                lines.append(f"- {r['path']}: deepest pass-through at {r['pass_where']}.")
     for a in rows:
         for b in rows:
             if a is b or a["p_kpa"] != b["p_kpa"] or a["tets"] <= b["tets"]:

@@ -113,6 +113,85 @@ def cantilever_study(h_mm: float, layers: int, runs) -> tuple[list, float, int]:
     return rows, ref, model.tet_count
 
 
+def hold_study(args, cmd: str) -> str:
+    """The finger's tip at the end of a long pressure hold, explicit against XPBD.
+
+    Each pressure is ramped over ``--hold-ramp-s`` and held for ``--hold-s`` from the
+    explicit solver's settled state, both solvers frame by frame (``bench_xpbd.run``); with
+    the scene's damping the finger comes to rest during the hold, so the hold's end is the
+    static state reached along the dynamic load path. That passes the limit point where the
+    walls balloon (near 13-16 kPa on this mesh), where a relaxation from the previous level
+    creeps: the explicit one stops at its step budget at 19 kPa.
+    """
+    from bench_xpbd import _Config as _ConfigCfl, run
+    from warpfinger.cases import plan_cases
+
+    scene = load_scene("pneunet", [
+        f"mesh.max_size_mm={args.finger_mm}", f"mesh.min_layers={args.layers}",
+        f"pressure.ramp_s={args.hold_ramp_s}", f"pressure.hold_s={args.hold_s}",
+        f"pressure.release_s={args.hold_ramp_s}",
+        f"contact.enabled={'true' if args.contact == 'on' else 'false'}"])
+    mesh = build_mesh(scene)
+    model = build_model(scene, mesh)
+    probes = make_probes(scene, mesh)
+    rate = scene.output.frame_rate
+    frames = int(round((args.hold_ramp_s + args.hold_s) * rate))
+    window = int(round(0.1 * rate))
+    contact = (lambda: contact_of(scene, model)) if args.contact == "on" else (lambda: None)
+    ex = SolverExplicit(model, scene.solver, contact=contact(), deviatoric="element")
+    settled = model.state()
+    if not ex.relax(settled, model.control(), tol=1e-4).converged:
+        raise RuntimeError("settling did not converge")
+    rows = []
+    for kpa in args.pressures_kpa:
+        spec = plan_cases(scene, schedule="levels", levels=[kpa * 1e3])[0]
+        ref, wall_ex, steps_ex = run(ex, model, probes, settled, spec.schedule, frames, rate)
+        u = ref[-1]
+        moving = float(np.linalg.norm(np.diff(ref[-window - 1:], axis=0), axis=1).sum()
+                       / np.linalg.norm(u))
+        print(f"{kpa} kPa explicit: {u * 1e3} mm, {wall_ex:.0f} s", flush=True)
+        for cfl in args.hold_cfl:
+            xs = SolverXPBD(model, _ConfigCfl(scene.solver, args.iterations, 0, cfl),
+                            contact=contact())
+            try:
+                got, wall, steps = run(xs, model, probes, settled, spec.schedule, frames,
+                                       rate, substeps=0)
+            except SimulationError as exc:
+                print(f"{kpa} kPa xpbd_cfl {cfl}: {exc}", flush=True)
+                FAILED.append((f"SolverXPBD (xpbd_cfl {cfl:g})", kpa * 1e3, str(exc)))
+                rows.append((kpa, u, moving, wall_ex, steps_ex, cfl, None, None, 0))
+                continue
+            print(f"{kpa} kPa xpbd_cfl {cfl}: {got[-1] * 1e3} mm, {rel(got[-1], u):.4f}, "
+                  f"{wall:.0f} s", flush=True)
+            rows.append((kpa, u, moving, wall_ex, steps_ex, cfl, got[-1], wall, steps))
+    sim = frames / rate
+    lines = [
+        f"Command: `{cmd.strip()}` ({platform.machine()}, {platform.system()}, one core). "
+        f"Default finger, grid {args.finger_mm:g} mm, {args.layers} element(s) through the "
+        f"walls ({model.tet_count:,} tets), contact {args.contact}, nodal volume, the "
+        f"scene's damping ({scene.solver.damping:g} /s); each pressure ramped over "
+        f"{args.hold_ramp_s:g} s and held {args.hold_s:g} s from the explicit solver's "
+        f"settled state, both solvers frame by frame at {rate:g} Hz; the tips at the hold's "
+        f"end. XPBD: {args.iterations} iterations, automatic substeps at xpbd_cfl (the "
+        "fraction of its step estimate, the scene's default 0.5). Still moving: the explicit "
+        "tip's path over the hold's last 0.1 s over |u|.", "",
+        "| p [kPa] | explicit tip dx, dz [mm] | still moving | xpbd_cfl | XPBD tip dx, dz "
+        "[mm] | difference / |tip| | mean substep [us] / explicit step [us] | wall XPBD / "
+        "explicit [s] |", "|---|---|---|---|---|---|---|---|"]
+    for kpa, u, moving, wall_ex, steps_ex, cfl, g, wall, steps in rows:
+        head = (f"| {kpa:g} | {u[0] * 1e3:+.3f}, {u[2] * 1e3:+.3f} | {moving:.4f} | "
+                f"{cfl:g} |")
+        if g is None:
+            lines.append(head + " failed | - | - | - |")
+            continue
+        lines.append(head + f" {g[0] * 1e3:+.3f}, {g[2] * 1e3:+.3f} | "
+                     f"{rel(g, u) * 100:.2f} % | {sim / steps * 1e6:.2f} / "
+                     f"{sim / steps_ex * 1e6:.2f} | {wall:.0f} / {wall_ex:.0f} |")
+    for name, pa_, message in FAILED:
+        lines.append(f"- {name} at {pa_ / 1e3:g} kPa failed: {message}")
+    return "\n".join(lines) + "\n"
+
+
 def rel(a, b) -> float:
     return float(np.linalg.norm(np.asarray(a) - np.asarray(b)) / np.linalg.norm(b))
 
@@ -133,7 +212,12 @@ def main(argv=None) -> int:
     p.add_argument("--cantilever-layers", type=int, default=2)
     p.add_argument("--max-steps", type=int, default=200_000,
                    help="step budget of each finger relaxation (either solver)")
-    p.add_argument("--part", choices=("finger", "cantilever", "both"), default="both")
+    p.add_argument("--part", choices=("finger", "cantilever", "both", "hold"), default="both",
+                   help="hold: the tip at the end of a long hold, not by relaxation")
+    p.add_argument("--hold-ramp-s", type=float, default=0.2, help="--part hold: ramp [s]")
+    p.add_argument("--hold-s", type=float, default=0.5, help="--part hold: hold [s]")
+    p.add_argument("--hold-cfl", type=float, nargs="+", default=[0.5, 0.25],
+                   help="--part hold: xpbd_cfl of each XPBD run")
     p.add_argument("--no-md", action="store_true", help="print only")
     p.add_argument("--section", default="XPBD solver: finger tip against the explicit solver",
                    help="VALIDATION.md section of the finger part")
@@ -142,6 +226,12 @@ def main(argv=None) -> int:
 
     wp.config.quiet = True
     cmd = "python tools/validate_xpbd.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    if args.part == "hold":
+        body = hold_study(args, cmd)
+        print(body)
+        if not args.no_md:
+            write_section(args.section, body)
+        return 0
     if args.part in ("cantilever", "both"):
         runs = [(0.5, 2), (0.25, 2), (0.125, 2), (0.5, 1), (0.5, 4), (0.5, 8)]
         rows, ref, tets = cantilever_study(args.cantilever_mm, args.cantilever_layers, runs)
