@@ -3,10 +3,13 @@
 Measures the cantilever's relaxed tip deflection with both solvers at several relaxation
 substeps (``SolverXPBD.relax_cfl``) and iteration counts, and the default finger's
 quasi-static tip displacement at 4, 10 and 19 kPa (from the settled state, by
-continuation), with the same substep / iteration study at one pressure.
+continuation), with the same substep / iteration study at one pressure; ``--part hold``
+compares the tips at the end of a long pressure hold instead (the static state reached
+along the dynamic load path, past the limit point where a relaxation creeps).
 
     python tools/validate_xpbd.py                          # the defaults below
     python tools/validate_xpbd.py --finger-mm 6 --layers 1 --contact off
+    python tools/validate_xpbd.py --part hold --pressures-kpa 4 10 19 --hold-cfl 0.5 0.25
 """
 
 from __future__ import annotations

@@ -458,7 +458,10 @@ class SolverConfig:
     xpbd_cfl: float = _key("xpbd_cfl", rule=FRACTION, default=0.5)
     """XPBD: fraction of the shear-wave limit taken as the substep when
     ``xpbd_substeps_per_frame`` is 0 (an accuracy choice more than a stability one:
-    XPBD's error grows with the substep squared, VALIDATION.md)."""
+    XPBD's static fixed point is off by the substep squared, VALIDATION.md; along a
+    19 kPa pressurise / hold / release of the coarse finger the tip is 8.8 % of its peak
+    off the explicit run at 0.5 and within 3 % at every frame from 0.25 down,
+    BENCHMARKS.md)."""
 
     def check(self, s="solver"):
         if self.kind == "xpbd" and self.deviatoric == "edge":
