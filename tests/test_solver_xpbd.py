@@ -276,6 +276,53 @@ def test_finger_quasi_static_tip_matches_explicit_by_continuation():
     assert np.linalg.norm(tip - ref) <= 0.03 * np.linalg.norm(ref)
 
 
+def test_finger_at_the_end_of_a_hold_with_contact_converges_to_explicit():
+    """The coarse finger (8 mm, one layer) ramped to 10 kPa over 0.1 s and held 0.3 s, contact
+    on (its gaps close near 8 kPa): the tip at the hold's end, XPBD against the explicit
+    solver from the same settled state, at two automatic substeps (xpbd_cfl 0.25, 0.125).
+    The CI version of ``tools/validate_xpbd.py --part hold`` (VALIDATION.md: 6 mm at 4, 10
+    and 19 kPa within 3 % at 0.25)."""
+    from warpfinger.cases import plan_cases
+    from warpfinger.contact import ContactPenalty
+
+    scene = load_scene("pneunet", ["mesh.max_size_mm=8", "mesh.min_layers=1",
+                                   "pressure.ramp_s=0.1", "pressure.hold_s=0.3",
+                                   "pressure.release_s=0.1"])
+    mesh = build_mesh(scene)
+    model = build_model(scene, mesh)
+    probes = make_probes(scene, mesh)
+    schedule = plan_cases(scene, schedule="levels", levels=[10e3])[0].schedule
+    settled = model.state()
+    explicit = SolverExplicit(model, scene.solver, deviatoric="element",
+                              contact=ContactPenalty.from_config(model, scene.contact))
+    assert explicit.relax(settled, model.control(), tol=TOL).converged
+    tip0 = probes.read(settled.positions())[0]
+    frames = 40  # 0.4 s at 100 Hz: the ramp and the hold
+
+    def hold_end(solver):
+        a, b, control = model.state(), model.state(), model.control()
+        a.assign(settled)
+        t, step = 0.0, 0
+        for k in range(1, frames + 1):
+            a, b, t, step = solver.advance(
+                a, b, control, k / 100 - t, time=t, step=step,
+                on_step=lambda time, c: c.set_pressure(float(schedule.value(time))))
+            t = k / 100
+        return probes.read(a.positions())[0] - tip0
+
+    ref = hold_end(explicit)
+    errors = []
+    for cfl in (0.25, 0.125):
+        xpbd = SolverXPBD(model, Config(iterations=2, damping=scene.solver.damping, cfl=cfl),
+                          contact=ContactPenalty.from_config(model, scene.contact))
+        errors.append(float(np.linalg.norm(hold_end(xpbd) - ref) / np.linalg.norm(ref)))
+    assert np.linalg.norm(ref) > 0.03  # past the gaps' closure: the tip moves about 38 mm
+    # Measured 4.03 % and 0.85 %: the fixed point's O(h^2) offset falls 4 times per halving
+    # of the substep; at least 2 (first order, the dynamic path's share) is asked, and the
+    # brief's 3 % at the finer one.
+    assert errors[1] <= errors[0] / 2.0
+    assert errors[1] <= 0.03
+
 def transient(model, solver, steps, dt):
     state, other, control = model.state(), model.state(), model.control()
     state, other, _, _ = solver.advance(state, other, control, steps * dt, substeps=steps)

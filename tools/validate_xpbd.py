@@ -123,8 +123,8 @@ def hold_study(args, cmd: str) -> str:
     explicit solver's settled state, both solvers frame by frame (``bench_xpbd.run``); with
     the scene's damping the finger comes to rest during the hold, so the hold's end is the
     static state reached along the dynamic load path. That passes the limit point where the
-    walls balloon (near 13-16 kPa on this mesh), where a relaxation from the previous level
-    creeps: the explicit one stops at its step budget at 19 kPa.
+    walls balloon (between 13 and 16 kPa on the coarse mesh, VALIDATION.md), which a
+    relaxation continued from the previous level has to creep past.
     """
     from bench_xpbd import _Config as _ConfigCfl, run
     from warpfinger.cases import plan_cases
@@ -178,16 +178,19 @@ def hold_study(args, cmd: str) -> str:
         f"end. XPBD: {args.iterations} iterations, automatic substeps at xpbd_cfl (the "
         "fraction of its step estimate, the scene's default 0.5). Still moving: the explicit "
         "tip's path over the hold's last 0.1 s over |u|.", "",
-        "| p [kPa] | explicit tip dx, dz [mm] | still moving | xpbd_cfl | XPBD tip dx, dz "
-        "[mm] | difference / |tip| | mean substep [us] / explicit step [us] | wall XPBD / "
-        "explicit [s] |", "|---|---|---|---|---|---|---|---|"]
+        "| p [kPa] | explicit tip dx, dy, dz [mm] | still moving | xpbd_cfl | XPBD tip dx, "
+        "dy, dz [mm] | difference / |tip| | mean substep [us] / explicit step [us] | wall "
+        "XPBD / explicit [s] |", "|---|---|---|---|---|---|---|---|"]
+
+    def tip(t):
+        return ", ".join(f"{c * 1e3:+.3f}" for c in t)
+
     for kpa, u, moving, wall_ex, steps_ex, cfl, g, wall, steps in rows:
-        head = (f"| {kpa:g} | {u[0] * 1e3:+.3f}, {u[2] * 1e3:+.3f} | {moving:.4f} | "
-                f"{cfl:g} |")
+        head = f"| {kpa:g} | {tip(u)} | {moving:.4f} | {cfl:g} |"
         if g is None:
             lines.append(head + " failed | - | - | - |")
             continue
-        lines.append(head + f" {g[0] * 1e3:+.3f}, {g[2] * 1e3:+.3f} | "
+        lines.append(head + f" {tip(g)} | "
                      f"{rel(g, u) * 100:.2f} % | {sim / steps * 1e6:.2f} / "
                      f"{sim / steps_ex * 1e6:.2f} | {wall:.0f} / {wall_ex:.0f} |")
     for name, pa_, message in FAILED:

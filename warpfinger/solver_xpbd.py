@@ -174,8 +174,11 @@ class SolverXPBD:
     10 kPa, with the walls in contact, 71 % at 0.5, 8.4 % at 0.25 and 2.2 % at 0.125
     (VALIDATION.md): 0.125 is the largest of these within 3 % of the explicit solver at
     both pressures. At 19 kPa, applied at once from the settled state, the relaxation
-    inverts an element of the coarse finger at 0.25 and at 0.125 alike (VALIDATION.md,
-    "XPBD solver: finger at 19 kPa with contact"), where the explicit one converges."""
+    inverted an element of the coarse finger at 0.25 and at 0.125 alike while its substep
+    was fixed at the start state's (VALIDATION.md, "XPBD solver: finger at 19 kPa with
+    contact"); it now follows the body (:meth:`relax`). The 19 kPa comparison is made at
+    the end of a long hold, the static state along the dynamic load path (VALIDATION.md,
+    "XPBD solver: finger at the end of a pressure hold against the explicit solver")."""
     relax_secants: int = 3
     """:meth:`relax` damps with the smallest of this many last window secants (see there)."""
 
