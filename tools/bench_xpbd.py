@@ -51,6 +51,17 @@ class _Config:
             self.xpbd_cfl = cfl
 
 
+def level_finger(max_size_mm, layers, ramp_s, hold_s, contact: bool, device="cpu"):
+    """The default finger's scene (grid, layers, a level case's ramp / hold / release = ramp,
+    contact on or off), its mesh, model and probes."""
+    scene = load_scene("pneunet", [
+        f"mesh.max_size_mm={max_size_mm}", f"mesh.min_layers={layers}",
+        f"pressure.ramp_s={ramp_s}", f"pressure.hold_s={hold_s}",
+        f"pressure.release_s={ramp_s}", f"contact.enabled={'true' if contact else 'false'}"])
+    mesh = build_mesh(scene)
+    return scene, mesh, build_model(scene, mesh, device=device), make_probes(scene, mesh)
+
+
 def run(solver, model, probes, settled, schedule, frames, rate, substeps=None):
     """Tip displacement per frame [m], shape (frames + 1, 3); wall time [s]; steps."""
     a, b, control = model.state(), model.state(), model.control()
@@ -94,14 +105,8 @@ def main(argv=None) -> int:
     p.add_argument("--no-md", action="store_true")
     args = p.parse_args(argv)
     wp.config.quiet = True
-    scene = load_scene("pneunet", [
-        f"mesh.max_size_mm={args.max_size_mm}", f"mesh.min_layers={args.layers}",
-        f"pressure.ramp_s={args.ramp_s}", f"pressure.hold_s={args.hold_s}",
-        f"pressure.release_s={args.ramp_s}",
-        f"contact.enabled={'true' if args.contact == 'on' else 'false'}"])
-    mesh = build_mesh(scene)
-    model = build_model(scene, mesh, device=args.device)
-    probes = make_probes(scene, mesh)
+    scene, mesh, model, probes = level_finger(args.max_size_mm, args.layers, args.ramp_s,
+                                              args.hold_s, args.contact == "on", args.device)
     spec = plan_cases(scene, schedule="levels", levels=[args.pressure_kpa * 1e3])[0]
     rate = scene.output.frame_rate
     frames = int(round(spec.schedule.duration_s * rate))

@@ -126,17 +126,11 @@ def hold_study(args, cmd: str) -> str:
     walls balloon (between 13 and 16 kPa on the coarse mesh, VALIDATION.md), which a
     relaxation continued from the previous level has to creep past.
     """
-    from bench_xpbd import _Config as _ConfigCfl, run
+    from bench_xpbd import _Config as _ConfigCfl, level_finger, run
     from warpfinger.cases import plan_cases
 
-    scene = load_scene("pneunet", [
-        f"mesh.max_size_mm={args.finger_mm}", f"mesh.min_layers={args.layers}",
-        f"pressure.ramp_s={args.hold_ramp_s}", f"pressure.hold_s={args.hold_s}",
-        f"pressure.release_s={args.hold_ramp_s}",
-        f"contact.enabled={'true' if args.contact == 'on' else 'false'}"])
-    mesh = build_mesh(scene)
-    model = build_model(scene, mesh)
-    probes = make_probes(scene, mesh)
+    scene, mesh, model, probes = level_finger(args.finger_mm, args.layers, args.hold_ramp_s,
+                                              args.hold_s, args.contact == "on")
     rate = scene.output.frame_rate
     frames = int(round((args.hold_ramp_s + args.hold_s) * rate))
     window = int(round(0.1 * rate))
