@@ -278,7 +278,7 @@ def test_finger_quasi_static_tip_matches_explicit_by_continuation():
 
 def test_finger_at_the_end_of_a_hold_with_contact_converges_to_explicit():
     """The coarse finger (8 mm, one layer) ramped to 10 kPa over 0.1 s and held 0.3 s, contact
-    on (its gaps close near 8 kPa): the tip at the hold's end, XPBD against the explicit
+    on (the 6 mm mesh's gaps close at 8-10 kPa, VALIDATION.md): the tip at the hold's end, XPBD against the explicit
     solver from the same settled state, at two automatic substeps (xpbd_cfl 0.25, 0.125).
     The CI version of ``tools/validate_xpbd.py --part hold`` (VALIDATION.md: 6 mm at 4, 10
     and 19 kPa within 3 % at 0.25)."""
@@ -316,7 +316,7 @@ def test_finger_at_the_end_of_a_hold_with_contact_converges_to_explicit():
         xpbd = SolverXPBD(model, Config(iterations=2, damping=scene.solver.damping, cfl=cfl),
                           contact=ContactPenalty.from_config(model, scene.contact))
         errors.append(float(np.linalg.norm(hold_end(xpbd) - ref) / np.linalg.norm(ref)))
-    assert np.linalg.norm(ref) > 0.03  # past the gaps' closure: the tip moves about 38 mm
+    assert np.linalg.norm(ref) > 0.03  # a large bend [m]: the tip moves about 38 mm
     # Measured 4.03 % and 0.85 %: the fixed point's O(h^2) offset falls 4 times per halving
     # of the substep; at least 2 (first order, the dynamic path's share) is asked, and the
     # brief's 3 % at the finer one.
