@@ -14,7 +14,8 @@ reports, at the last frame at the peak pressure:
   ``--window`` s of the hold, over |u|;
 - the smallest element volume ratio J over the frames up to then, and the deepest
   pass-through of a surface vertex into the solid (``ContactPenalty.penetration``) over
-  every ``--stride``-th of those frames and the last one;
+  every ``--stride``-th of those frames and the last one, and where it lies (the vertices
+  that passed at that frame, the deepest one's feature and how far the solid covers it);
 
 and, for cases of equal pressure on different meshes, the relative change of the tip
 displacement |u_a - u_b| / |u_b|, against the 3 % asked of the quasi-static tip.

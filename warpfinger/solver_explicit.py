@@ -401,7 +401,7 @@ class SolverExplicit:
         A check every ``check_steps`` can find a blow-up after it has spread: the lowest
         numbered non-finite node or inverted element is then anywhere in the spread region,
         not where it began. The smallest volume ratio of the last good state points there
-        (tests/test_solver_explicit.py: a single element crushed by a kick).
+        (tests/test_solver_explicit.py: a node pushed into its star, then NaN elsewhere).
         """
         if self._last_good is None:
             return None, ""
