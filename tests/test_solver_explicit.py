@@ -473,7 +473,6 @@ def test_check_reports_non_finite_and_runaway_nodes():
     solver.check(model.state(), 0, 0.0)  # the rest state passes
 
 
-
 def test_blow_up_names_where_it_began_from_the_last_check_that_passed():
     """A check every 100 steps sees a blow-up after it has spread: the lowest numbered
     non-finite node is then anywhere. The error also names the most compressed element of
@@ -502,6 +501,7 @@ def test_blow_up_names_where_it_began_from_the_last_check_that_passed():
     assert J < 1.0
     assert (f"at the last check that passed (step 100, t = 0.001 s) the most compressed "
             f"element was {err.suspect} (J = {J:.4g}" in str(err))
+
 
 # --- Loads -------------------------------------------------------------------------------
 

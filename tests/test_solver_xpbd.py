@@ -278,8 +278,9 @@ def test_finger_quasi_static_tip_matches_explicit_by_continuation():
 
 def test_finger_at_the_end_of_a_hold_with_contact_converges_to_explicit():
     """The coarse finger (8 mm, one layer) ramped to 10 kPa over 0.1 s and held 0.3 s, contact
-    on (the 6 mm mesh's gaps close at 8-10 kPa, VALIDATION.md): the tip at the hold's end, XPBD against the explicit
-    solver from the same settled state, at two automatic substeps (xpbd_cfl 0.25, 0.125).
+    on (the 6 mm mesh's gaps close at 8-10 kPa, VALIDATION.md): the tip at the hold's end,
+    XPBD against the explicit solver from the same settled state, at two automatic substeps
+    (xpbd_cfl 0.25, 0.125).
     The CI version of ``tools/validate_xpbd.py --part hold`` (VALIDATION.md: 6 mm at 4, 10
     and 19 kPa within 3 % at 0.25)."""
     from warpfinger.cases import plan_cases
@@ -322,6 +323,7 @@ def test_finger_at_the_end_of_a_hold_with_contact_converges_to_explicit():
     # brief's 3 % at the finer one.
     assert errors[1] <= errors[0] / 2.0
     assert errors[1] <= 0.03
+
 
 def transient(model, solver, steps, dt):
     state, other, control = model.state(), model.state(), model.control()

@@ -43,7 +43,9 @@ def write_section(name: str, body: str) -> None:
 
 
 class _Config:
-    def __init__(self, base, iterations, substeps, cfl=None):
+    """The scene's solver settings with the XPBD ones replaced (substeps 0: automatic)."""
+
+    def __init__(self, base, iterations, substeps=0, cfl=None):
         for name in ("volumetric", "xpbd_cfl", "damping"):
             setattr(self, name, getattr(base, name))
         self.xpbd_iterations, self.xpbd_substeps = iterations, substeps

@@ -27,6 +27,7 @@ from warpfinger.probes import make_probes
 from warpfinger.scene import load_scene
 from warpfinger.solver_explicit import SimulationError, SolverExplicit
 from warpfinger.solver_xpbd import SolverXPBD
+from bench_xpbd import _Config, level_finger, run
 from validation_md import write_section
 
 RELAX_TOL = 1e-3
@@ -34,15 +35,6 @@ FAILED: list = []
 """(solver, pressure [Pa], message) of every solve that blew up (the later levels are skipped)."""
 NOT_CONVERGED: list = []
 """(solver, pressure [Pa], final motion) of every solve that hit its step budget."""
-
-
-class _Config:
-    """The scene's solver settings with XPBD ones replaced."""
-
-    def __init__(self, base, iterations):
-        for name in ("volumetric", "xpbd_cfl", "damping"):
-            setattr(self, name, getattr(base, name))
-        self.xpbd_iterations, self.xpbd_substeps = iterations, 0
 
 
 def finger(h_mm: float, layers: int, contact: bool):
@@ -126,7 +118,6 @@ def hold_study(args, cmd: str) -> str:
     walls balloon (between 13 and 16 kPa on the coarse mesh, VALIDATION.md), which a
     relaxation continued from the previous level has to creep past.
     """
-    from bench_xpbd import _Config as _ConfigCfl, level_finger, run
     from warpfinger.cases import plan_cases
 
     scene, mesh, model, probes = level_finger(args.finger_mm, args.layers, args.hold_ramp_s,
@@ -148,7 +139,7 @@ def hold_study(args, cmd: str) -> str:
                        / np.linalg.norm(u))
         print(f"{kpa} kPa explicit: {u * 1e3} mm, {wall_ex:.0f} s", flush=True)
         for cfl in args.hold_cfl:
-            xs = SolverXPBD(model, _ConfigCfl(scene.solver, args.iterations, 0, cfl),
+            xs = SolverXPBD(model, _Config(scene.solver, args.iterations, cfl=cfl),
                             contact=contact())
             try:
                 got, wall, steps = run(xs, model, probes, settled, spec.schedule, frames,
