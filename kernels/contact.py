@@ -387,33 +387,83 @@ def contact_stiffness_kernel(
 
 
 @wp.kernel
-def inside_probe_kernel(
+def tet_bounds_kernel(
+    q: wp.array(dtype=wp.vec3),
+    q_lo: wp.array(dtype=wp.vec3),
+    tets: wp.array2d(dtype=wp.int32),
+    lowers: wp.array(dtype=wp.vec3),
+    uppers: wp.array(dtype=wp.vec3),
+):
+    """Axis-aligned box of each tet at the positions q + q_lo [m], for a ``wp.Bvh``."""
+    e = wp.tid()
+    lo = q[tets[e, 0]] + q_lo[tets[e, 0]]
+    hi = lo
+    for a in range(1, 4):
+        x = q[tets[e, a]] + q_lo[tets[e, a]]
+        lo = wp.min(lo, x)
+        hi = wp.max(hi, x)
+    lowers[e] = lo
+    uppers[e] = hi
+
+
+@wp.func
+def inside_tet(x: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3, d: wp.vec3,
+               margin: float) -> bool:
+    """True when all four barycentric coordinates of x in tet abcd exceed ``margin``."""
+    m = wp.mat33(b[0] - a[0], c[0] - a[0], d[0] - a[0],
+                 b[1] - a[1], c[1] - a[1], d[1] - a[1],
+                 b[2] - a[2], c[2] - a[2], d[2] - a[2])
+    det = wp.determinant(m)
+    if det == 0.0:
+        return False
+    lam = wp.inverse(m) * (x - a)
+    return (lam[0] > margin and lam[1] > margin and lam[2] > margin
+            and 1.0 - lam[0] - lam[1] - lam[2] > margin)
+
+
+@wp.kernel
+def overlap_kernel(
+    bvh: wp.uint64,
+    q: wp.array(dtype=wp.vec3),
+    q_lo: wp.array(dtype=wp.vec3),
+    tets: wp.array2d(dtype=wp.int32),
+    nodes: wp.array(dtype=wp.int32),
+    margin: float,
     mesh: wp.uint64,
     points: wp.array(dtype=wp.vec3),
     rest: wp.array(dtype=wp.vec3),
     tris: wp.array2d(dtype=wp.int32),
-    normals: wp.array(dtype=wp.vec3),
-    offset: float,
     radius: float,
     exclusion: float,
+    inside: wp.array(dtype=wp.int32),
     depth: wp.array(dtype=float),
 ):
-    """Pass-through depth [m] of each surface vertex, 0 when it is outside the solid.
+    """Material overlap at each surface vertex: the tet (not one of its own) that holds it.
 
-    A vertex on the surface is neither in nor out; stepped ``offset`` along its outward
-    normal n_s it is outside unless it has gone into the solid through some wall, which the
-    winding number of the closed surface (``mesh`` built with ``support_winding_number``)
-    tells. The depth is then the distance to the nearest admissible triangle within
-    ``radius`` (``radius`` if none). A diagnostic, not a force.
+    A surface vertex lies in the closure of its own tets and, while no two parts of the
+    body overlap, in no other: a vertex strictly inside another tet (all barycentric
+    coordinates > ``margin``) is material of one part occupying the space of another, a
+    wall gone into its neighbour or a fold gone into itself. ``inside[s]`` gets that tet
+    (-1 when none) and ``depth[s]`` the vertex's distance to the nearest admissible surface
+    triangle within ``radius`` (``radius`` if none), 0 when outside. A diagnostic, not a
+    force. ``mesh`` is the refitted surface mesh over ``points``.
     """
     s = wp.tid()
-    y = points[s] + offset * normals[s]
-    inside = float(0.0)
-    face = int(0)
-    u = float(0.0)
-    v = float(0.0)
+    n = nodes[s]
+    x = q[n] + q_lo[n]
+    inside[s] = -1
     depth[s] = 0.0
-    if wp.mesh_query_point_sign_winding_number(mesh, y, 1.0e6, inside, face, u, v):
-        if inside < 0.0:
-            t, w, d, d0 = nearest_face(mesh, s, radius, points, rest, tris, exclusion)
-            depth[s] = d
+    query = wp.bvh_query_aabb(bvh, x, x)
+    e = int(0)
+    while wp.bvh_query_next(query, e):
+        i = tets[e, 0]
+        j = tets[e, 1]
+        k = tets[e, 2]
+        m = tets[e, 3]
+        if i != n and j != n and k != n and m != n:
+            if inside_tet(x, q[i] + q_lo[i], q[j] + q_lo[j], q[k] + q_lo[k],
+                          q[m] + q_lo[m], margin):
+                inside[s] = e
+    if inside[s] >= 0:
+        t, w, d, d0 = nearest_face(mesh, s, radius, points, rest, tris, exclusion)
+        depth[s] = d

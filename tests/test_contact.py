@@ -174,6 +174,31 @@ def test_nothing_touches_at_rest():
     assert contact.omega_max(state) == 0.0
 
 
+def test_pass_through_finds_material_inside_another_part():
+    # B moved down 1.3 mm from 1 mm above A: B's bottom face lies 0.3 mm inside A, A's top
+    # face 0.3 mm inside B. Reference: the 25 bottom vertices of B (5 x 5, all over A) and
+    # the 16 top vertices of A under B's interior (x, y in 2..5 mm) are each inside a tet of
+    # the other block. The depth is the distance to the nearest surface of the other block
+    # (its own triangles not around it are >= 0.7 mm off on the 1 mm grid): 0.3 mm to the
+    # face it went through, except A's vertices at y = 5 mm, 0.2 mm from B's side y = 5.2 mm
+    # (B spans x 1.3..5.3, y 1.2..5.2 mm). Tolerance: float32 positions, 8 ulp of 6 mm.
+    scene, mesh, model, n_a = two_blocks(1.0e-3)
+    contact = ContactPenalty(model)
+    into, depth = contact.overlaps(moved(model, n_a, 1.3e-3))
+    passed = contact.surface_nodes[into >= 0]
+    assert np.count_nonzero(passed >= n_a) == 25 and np.count_nonzero(passed < n_a) == 16
+    y = model.rest_positions_np[passed, 1]
+    expected = np.where((passed < n_a) & np.isclose(y, 5e-3), 0.2e-3, 0.3e-3)
+    assert np.allclose(depth[into >= 0], expected, rtol=0, atol=8 * U32 * 6e-3)
+    assert np.all(depth[into < 0] == 0.0)
+    # Every tet named holds its vertex and belongs to the other block.
+    tets = np.asarray(mesh.tets)
+    owner = tets[into[into >= 0]].min(axis=1) >= n_a
+    assert np.array_equal(owner, passed < n_a)
+    # 0.1 mm apart, inside the skin but not through: nothing has passed.
+    assert contact.penetration(moved(model, n_a, 0.9e-3)) == 0.0
+
+
 def test_verlet_lists_follow_the_motion_and_grow():
     # One contact object follows B down in 0.05 mm steps (lists rebuilt whenever a vertex
     # has moved skin / 2 = 0.15 mm); a fresh one, and one whose lists start one triangle

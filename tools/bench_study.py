@@ -4,8 +4,8 @@ Reads ``DIR/run/summary.json`` and the case files: steps, time-step range, wall 
 simulated seconds per wall second of each case (as the run measured them), and checks the
 frames: the smallest element volume ratio J over all frames (from the written nodes,
 float32), and the deepest pass-through of a surface vertex into the solid
-(``ContactPenalty.pass_through``: winding number of the current surface, independent of the
-contact force) over every ``--stride``-th frame and the frame of peak pressure. With
+(``ContactPenalty.pass_through``: a surface vertex inside a tet not its own, independent of
+the contact force) over every ``--stride``-th frame and the frame of peak pressure. With
 ``--time-log`` (the output of ``/usr/bin/time -v`` around the run) it adds the run's wall
 time and peak resident memory.
 

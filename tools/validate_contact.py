@@ -245,7 +245,7 @@ def report(args, sweeps, costs, case, command, machine, cost_mesh=None) -> str:
              "displacement and bending angle (bottom centre line at the tip, from +x toward "
              "-z) from the settled state; gaps = openings of the six gaps (2.5 mm at rest, "
              "touching at the contact thickness); pass-through = deepest surface vertex "
-             "inside the solid (winding number); min J = smallest tet volume ratio.", ""]
+             "inside a tet not its own; min J = smallest tet volume ratio.", ""]
     for s in sweeps:
         lines += [f"### h = {s['h_mm']:g} mm, {s['layers']} elements through the walls "
                   f"({s['tets']:,} tets, {s['surface_vertices']:,} surface vertices)", ""]

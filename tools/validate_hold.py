@@ -13,9 +13,9 @@ reports, at the last frame at the peak pressure:
 - how far from rest the finger still is: the tip's distance travelled over the last
   ``--window`` s of the hold, over |u|;
 - the smallest element volume ratio J over the frames up to then, and the deepest
-  pass-through of a surface vertex into the solid (``ContactPenalty.penetration``) over
-  every ``--stride``-th of those frames and the last one, and where it lies (the vertices
-  that passed at that frame, the deepest one's feature and how far the solid covers it);
+  pass-through of a surface vertex into a tet not its own (``ContactPenalty.penetration``)
+  over every ``--stride``-th of those frames and the last one, and where it lies (the
+  vertices that passed at that frame, the deepest one's feature and the tet it went into);
 
 and, for cases of equal pressure on different meshes, the relative change of the tip
 displacement |u_a - u_b| / |u_b|, against the 3 % asked of the quasi-static tip.
@@ -60,11 +60,11 @@ def hold_end(case) -> int:
 def deepest_vertex(case, contact, model, frame: int) -> str:
     """Where the pass-through of ``frame`` lies: the rest positions [mm] of the vertices that
     passed (up to ten, deepest first), the rest normals of the deepest one's triangles
-    (which feature of the body it is on), and how far the solid covering it reaches along
-    its outward normal (``ContactPenalty.pass_through`` probed at larger offsets)."""
+    (which feature of the body it is on), and the rest centroid of the tet it went into
+    (``ContactPenalty.overlaps``)."""
     state = model.state()
     state.set_positions(case["node_points_m"][frame].astype(np.float64))
-    depth = contact.pass_through(state)
+    into, depth = contact.overlaps(state)
     passed = np.flatnonzero(depth > 0.0)
     passed = passed[np.argsort(depth[passed])[::-1]]
     s = int(passed[0])
@@ -74,15 +74,13 @@ def deepest_vertex(case, contact, model, frame: int) -> str:
     n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
     n = np.unique(np.round(n / np.linalg.norm(n, axis=1, keepdims=True), 2), axis=0)
     normals = ", ".join("(" + ", ".join(f"{c:+.2g}" for c in v) + ")" for v in n)
-    covered = [o for o in (0.25, 0.5, 1.0, 2.0)
-               if contact.pass_through(state, offset=o * 1e-3)[s] > 0.0]
-    reach = (f"still inside at {max(covered):g} mm" if covered else "outside at 0.25 mm")
+    tet = model.rest_positions_np[model.mesh.tets[into[s]]].mean(axis=0) * 1e3
     where = "; ".join(f"({r[0]:.1f}, {r[1]:.1f}, {r[2]:.1f}) {depth[v] * 1e3:.3f}"
                       for v, r in zip(passed[:10], rest[passed[:10]]))
     return (f"t = {case.time[frame]:.2f} s, {len(passed)} vertices passed; rest position "
             f"[mm] and depth [mm] of each: {where}{' ...' if len(passed) > 10 else ''}; "
-            f"the deepest one's triangles have the rest normals {normals}; along its "
-            f"current outward normal it is {reach}")
+            f"the deepest one's triangles have the rest normals {normals}; it went into "
+            f"the tet whose rest centroid is ({tet[0]:.1f}, {tet[1]:.1f}, {tet[2]:.1f}) mm")
 
 
 def check_case(path, window: float, stride: int) -> dict:
@@ -151,7 +149,7 @@ def main(argv=None) -> int:
         "hold at the peak pressure. Tip from the settled state; angle of the bottom centre "
         "line at the tip (from +x toward -z, unwrapped); still moving: the tip's path over "
         f"the last {args.window:g} s of the hold over |u| (0 at rest); min J and the deepest "
-        "pass-through (winding number of the surface) over the frames up to the hold's end "
+        "pass-through (a surface vertex inside a tet not its own) over the frames up to the hold's end "
         f"(pass-through: every {args.stride}th and the last).",
         "",
         "| case file | mesh | tets | p [kPa] | hold [s] | tip dx [mm] | tip dz [mm] | |u| [mm] "

@@ -270,45 +270,51 @@ class ContactPenalty:
         d = self._energy_and_distance(state)[1]
         return np.where(d < 0.0, np.inf, d)
 
-    def pass_through(self, state, offset: float | None = None,
-                     radius: float = 3.0e-3) -> np.ndarray:
+    def pass_through(self, state, radius: float = 3.0e-3) -> np.ndarray:
         """How deep each surface vertex has passed into the solid [m], shape (S,); 0 if not.
 
-        Each vertex is stepped ``offset`` [m] (default a quarter of the thickness) along its
-        outward normal and tested with the winding number of the current closed surface:
-        inside means it has gone through a wall (or the body folded into itself); the depth
-        is its distance to the nearest admissible triangle within ``radius`` [m]. Independent
-        of the contact force. A vertex squeezed closer than ``offset`` to a wall, more than
-        three quarters into the skin, is reported too.
+        A vertex has passed when it lies strictly inside a tet that is not one of its own
+        (:meth:`overlaps`): material of one part where another part is, a wall gone into
+        its neighbour or a fold gone into itself. The depth is its distance to the nearest
+        admissible triangle within ``radius`` [m]. Exact for the discrete body (no normal or
+        offset to choose), independent of the contact force; a vertex squeezed into the
+        skin but not past the surface is not counted.
         """
-        offset = 0.25 * self.thickness if offset is None else float(offset)
-        self._gather(state)
-        if "probe" not in self._scratch:
-            self._scratch["probe"] = wp.Mesh(
-                points=self._points, support_winding_number=True,
-                indices=wp.array(self.surface_tris.ravel(), dtype=wp.int32,
-                                 device=self.model.device))
-        probe = self._scratch["probe"]
-        probe.refit()
-        x = self._points.numpy().astype(np.float64)
-        p = x[self.surface_tris]
-        # Mean of the unit face normals, not area-weighted: at a concave edge between a
-        # large and a small face the area-weighted normal is nearly tangent to the small
-        # one, and a slight bend of that face puts the probe point behind it.
-        face_n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-        face_n /= np.linalg.norm(face_n, axis=1, keepdims=True)
-        normal = np.zeros_like(x)
-        for i in range(3):
-            np.add.at(normal, self.surface_tris[:, i], face_n)
-        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        return self.overlaps(state, radius)[1]
+
+    def overlaps(self, state, radius: float = 3.0e-3) -> tuple[np.ndarray, np.ndarray]:
+        """For each surface vertex, the tet it has passed into (-1: none) and the depth [m]
+        (:meth:`pass_through`), shape (S,) each.
+
+        The tets' boxes go into a ``wp.Bvh`` (built on the first call, refitted after);
+        a vertex counts as inside when all four barycentric coordinates exceed 1e-5,
+        about 10 nm in a 1 mm tet, well above float32 rounding and below any overlap
+        that matters.
+        """
+        d = self.model.device
+        tets = self.model.tet_indices
+        if "tet_bvh" not in self._scratch:
+            lowers = wp.zeros(self.model.tet_count, dtype=wp.vec3, device=d)
+            uppers = wp.zeros(self.model.tet_count, dtype=wp.vec3, device=d)
+            wp.launch(kc.tet_bounds_kernel, dim=self.model.tet_count,
+                      inputs=[state.particle_q, state.particle_q_lo, tets],
+                      outputs=[lowers, uppers], device=d)
+            self._scratch["tet_bvh"] = wp.Bvh(lowers, uppers)
+        else:
+            bvh = self._scratch["tet_bvh"]
+            wp.launch(kc.tet_bounds_kernel, dim=self.model.tet_count,
+                      inputs=[state.particle_q, state.particle_q_lo, tets],
+                      outputs=[bvh.lowers, bvh.uppers], device=d)
+            bvh.refit()
+        self.update(state)
+        inside = self._buffer("inside", wp.int32)
         depth = self._buffer("depth", float)
-        wp.launch(kc.inside_probe_kernel, dim=self.vertex_count,
-                  inputs=[probe.id, self._points, self._rest, self._tris,
-                          wp.array(normal.astype(np.float32), dtype=wp.vec3,
-                                   device=self.model.device), offset, float(radius),
-                          self.exclusion],
-                  outputs=[depth], device=self.model.device)
-        return depth.numpy().astype(np.float64)
+        wp.launch(kc.overlap_kernel, dim=self.vertex_count,
+                  inputs=[self._scratch["tet_bvh"].id, state.particle_q, state.particle_q_lo,
+                          tets, self._nodes, 1.0e-5, self.mesh.id, self._points, self._rest,
+                          self._tris, float(radius), self.exclusion],
+                  outputs=[inside, depth], device=d)
+        return inside.numpy().copy(), depth.numpy().astype(np.float64)
 
     def penetration(self, state) -> float:
         """Deepest pass-through [m] of any surface vertex, 0 when none (:meth:`pass_through`)."""
