@@ -95,6 +95,22 @@ def test_same_scene_same_numbers(beam_run, tmp_path):
         np.testing.assert_array_equal(a[key], b[key])
 
 
+def test_case_file_scene_says_how_the_run_was_made(tmp_path):
+    # simulate(quasi_static=True) on a scene whose [solver] says false: the case file's own
+    # scene must read true, so that the file alone tells a quasi-static run from a
+    # transient one.
+    import tomllib
+
+    scene = load_scene("cantilever", COARSE)
+    assert scene.solver.quasi_static is False
+    simulate(scene, plan_cases(scene, levels=[1e-5]), tmp_path, duration=0.01,
+             quasi_static=True, stream=None)
+    (case,) = load_run(tmp_path)
+    assert tomllib.loads(str(case["scene_toml"]))["solver"]["quasi_static"] is True
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["quasi_static"] is True
+
+
 def test_second_run_adds_its_cases_to_the_summary(beam_run, tmp_path):
     scene, _, _ = beam_run
     simulate(scene, plan_cases(scene, levels=[1e-5]), tmp_path, duration=0.01,

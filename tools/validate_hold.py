@@ -18,7 +18,11 @@ reports, at the last frame at the peak pressure:
   vertices that passed at that frame, the deepest one's feature and the tet it went into);
 
 and, for cases of equal pressure on different meshes, the relative change of the tip
-displacement |u_a - u_b| / |u_b|, against the 3 % asked of the quasi-static tip.
+displacement |u_a - u_b| / |u_b|, against the 3 % asked of the quasi-static tip; and the
+contact at the same frames, gap by gap: total force, where on the walls it acts (the
+force-weighted rest height of the touching vertices) and how many vertices carry it. A
+quasi-static case file (``warpfinger simulate --quasi-static``, Newton at every frame) is
+read at its last frame at the peak pressure, the same way.
 
 Usage: python tools/validate_hold.py CASE.npz [CASE.npz ...] [--window 0.1]
 Writes the section "Contact: the default finger at the end of a pressure hold".
@@ -39,6 +43,7 @@ import validation_md
 from bench_study import deepest_pass_through, min_volume_ratio
 
 from warpfinger.contact import ContactPenalty
+from warpfinger.gaps import gap_pairs
 from warpfinger.mesher import build_mesh
 from warpfinger.model import build_model
 from warpfinger.reproduce import tip_angles, tip_motion
@@ -83,6 +88,31 @@ def deepest_vertex(case, contact, model, frame: int) -> str:
             f"the tet whose rest centroid is ({tet[0]:.1f}, {tet[1]:.1f}, {tet[2]:.1f}) mm")
 
 
+def gap_contact(scene, mesh, model, contact, x) -> list[tuple[float, float, int]]:
+    """Contact at positions ``x`` [m], gap by gap: (force [N], force-weighted rest height z of
+    the touching vertices [m], touching vertices), then one entry for every other pair.
+
+    The force of a pair is k_s (delta - d) (``ContactPenalty.pairs``, float64 distance); a
+    pair belongs to gap i when its vertex lies on one of the gap's two facing faces.
+    """
+    state = model.state()
+    state.set_positions(x)
+    s, tri, w, k = contact.pairs(state)
+    c = np.einsum("pi,pij->pj", w, x[tri])
+    f = k * np.maximum(contact.thickness - np.linalg.norm(x[s] - c, axis=1), 0.0)
+    pairs = gap_pairs(scene.geometry, mesh.points)
+    owner = np.full(model.node_count, -1)
+    owner[pairs.a], owner[pairs.b] = pairs.gap, pairs.gap
+    z = model.rest_positions_np[s, 2]
+    out = []
+    for g in list(range(pairs.gap_count)) + [-1]:
+        m = owner[s] == g
+        force = float(f[m].sum())
+        out.append((force, float((f[m] * z[m]).sum() / force) if force > 0 else float("nan"),
+                    int(np.count_nonzero(m))))
+    return out
+
+
 def check_case(path, window: float, stride: int) -> dict:
     case = load_case(path)
     scene = scene_from_dict(tomllib.loads(str(case["scene_toml"])), name=case.name)
@@ -93,6 +123,9 @@ def check_case(path, window: float, stride: int) -> dict:
     model = build_model(scene, mesh)
     contact = ContactPenalty.from_config(model, scene.contact)
     complete = bool(case.arrays.get("complete", True))
+    # Case files written before their scene recorded a --quasi-static run: the summary says.
+    quasi = bool(scene.solver.quasi_static
+                 or load_summary(Path(path).parent).get("quasi_static", False))
     k = hold_end(case) if complete else len(case.time) - 1
     time = case.time
     back = int(np.searchsorted(time, time[k] - window - 1e-9))
@@ -106,6 +139,8 @@ def check_case(path, window: float, stride: int) -> dict:
     depth, at = (deepest_pass_through(case, contact, model, frames) if contact is not None
                  else (float("nan"), -1))
     where = deepest_vertex(case, contact, model, at) if depth > 0.0 else ""
+    gaps = (gap_contact(scene, mesh, model, contact, case["node_points_m"][k].astype(np.float64))
+            if contact is not None and scene.geometry.kind == "pneunet" else [])
     peak = float(np.asarray(case["pressure_pa"]).max())
     p = peak / 1e3
     failure = None
@@ -122,7 +157,9 @@ def check_case(path, window: float, stride: int) -> dict:
                 np.asarray(case["pressure_pa"]).max(axis=1) >= peak)[0])]),
             "mesh": f"{scene.mesh.max_size * 1e3:g} mm / {scene.mesh.min_layers} layers",
             "tets": model.tet_count, "u_mm": u * 1e3, "angle": float(tip_angles(case)[k]),
-            "moving": path_len / max(float(np.linalg.norm(u)), 1e-300),
+            "moving": (float("nan") if quasi else
+                       path_len / max(float(np.linalg.norm(u)), 1e-300)),
+            "quasi_static": quasi, "gaps": gaps,
             "min_j": j, "min_j_t": float(time[j_at]), "pass_mm": depth * 1e3,
             "pass_where": where,
             "turn_back_mm": tip_motion(case, scene.clamp.length)["dz_turn_back_mm"]}
@@ -146,7 +183,8 @@ def main(argv=None) -> int:
         f"Command: `python tools/validate_hold.py {' '.join(args.cases)}` "
         f"({platform.machine()}, {platform.system()}). Level cases of the default finger "
         "(contact on, the scene's explicit solver and damping), each at the last frame of its "
-        "hold at the peak pressure. Tip from the settled state; angle of the bottom centre "
+        "hold at the peak pressure; a case with hold 'quasi-static' was solved by Newton at "
+        "every frame, read at its last. Tip from the settled state; angle of the bottom centre "
         "line at the tip (from +x toward -z, unwrapped); still moving: the tip's path over "
         f"the last {args.window:g} s of the hold over |u| (0 at rest); min J and the deepest "
         "pass-through (a surface vertex inside a tet not its own) over the frames up to the hold's end "
@@ -159,11 +197,13 @@ def main(argv=None) -> int:
     ]
     for r in rows:
         u = r["u_mm"]
-        hold = (f"{r['hold_s']:.2f}" if r["failure"] is None else
-                f"failed (last frame t = {r['t_end']:.2f} s, {r['p_last_kpa']:.1f} kPa)")
+        hold = (f"failed (last frame t = {r['t_end']:.2f} s, {r['p_last_kpa']:.1f} kPa)"
+                if r["failure"] is not None else
+                "quasi-static" if r["quasi_static"] else f"{r['hold_s']:.2f}")
         lines.append(f"| {r['path']} | {r['mesh']} | {r['tets']:,} | {r['p_kpa']:.1f} | "
                      f"{hold} | {u[0]:+.2f} | {u[2]:+.2f} | {np.linalg.norm(u):.2f} | "
-                     f"{r['angle']:.1f} | {r['turn_back_mm']:.1f} | {r['moving']:.4f} | "
+                     f"{r['angle']:.1f} | {r['turn_back_mm']:.1f} | "
+                     f"{'-' if np.isnan(r['moving']) else format(r['moving'], '.4f')} | "
                      f"{r['min_j']:.3f} ({r['min_j_t']:.2f}) | {r['pass_mm']:.3f} | "
                      f"{r['volume_ratio']:.1f} | {r['stretch']:.2f} |")
     lines += ["", "Checks:", ""]
@@ -202,6 +242,21 @@ def main(argv=None) -> int:
                          f"{np.linalg.norm(a['u_mm']):.2f} mm, {mag:+.2%}; angle "
                          f"{b['angle']:.1f} -> {a['angle']:.1f} deg): within "
                          f"{TOLERANCE:.0%}: {'yes' if d <= TOLERANCE else 'no'}.")
+    with_gaps = [r for r in rows if r["gaps"]]
+    if with_gaps:
+        count = len(with_gaps[0]["gaps"]) - 1
+        lines += ["", "Contact at the same frames, gap by gap from the clamp (`ContactPenalty."
+                  "pairs`): total force [mN] / force-weighted rest height z of the touching "
+                  "vertices [mm] / touching vertices; 'other': pairs off the gaps' facing "
+                  "faces.", "",
+                  "| case file | p [kPa] | " + " | ".join(f"gap {g}" for g in range(count))
+                  + " | other |", "|---|---|" + "---|" * (count + 1)]
+        for r in with_gaps:
+            cells = [f"{f * 1e3:.1f} / {z * 1e3:.2f} / {n}" if n else "-"
+                     for f, z, n in r["gaps"][:-1]]
+            f, _, n = r["gaps"][-1]
+            cells.append(f"{f * 1e3:.1f} / {n}" if n else "-")
+            lines.append(f"| {r['path']} | {r['p_kpa']:g} | " + " | ".join(cells) + " |")
     if args.note:
         lines += ["", args.note]
     body = "\n".join(lines)

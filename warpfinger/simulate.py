@@ -10,6 +10,7 @@ checked for blow-up before it is recorded, so a failed case keeps its good frame
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 import json
 import math
@@ -80,8 +81,15 @@ class CaseRunner:
         from warpfinger.solver_explicit import SolverExplicit
         from warpfinger.substrate import SubstrateStrip
 
+        if quasi_static is not None and quasi_static != scene.solver.quasi_static:
+            # The case files' scene must say how they were made.
+            from warpfinger.scene import scene_from_dict
+
+            data = copy.deepcopy(scene.data)
+            data.setdefault("solver", {})["quasi_static"] = bool(quasi_static)
+            scene = scene_from_dict(data, name=scene.name, path=scene.path)
         self.scene, self.mesh = scene, mesh
-        self.quasi_static = scene.solver.quasi_static if quasi_static is None else quasi_static
+        self.quasi_static = scene.solver.quasi_static
         self.duration, self.stream = duration, stream
         self.probes = make_probes(scene, mesh)
         self.model = build_model(scene, mesh, device=device)
