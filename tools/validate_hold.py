@@ -155,11 +155,13 @@ def check_case(path, window: float, stride: int) -> dict:
             "stretch": float(np.asarray(case["peak_stretch"])[: k + 1].max()),
             "hold_s": float(time[k] - time[int(np.flatnonzero(
                 np.asarray(case["pressure_pa"]).max(axis=1) >= peak)[0])]),
-            "mesh": f"{scene.mesh.max_size * 1e3:g} mm / {scene.mesh.min_layers} layers",
+            "mesh": f"{scene.mesh.max_size * 1e3:g} mm / {scene.mesh.min_layers} layers"
+                    + ("" if scene.solver.deviatoric == "auto" else
+                       f" / {scene.solver.deviatoric} strain"),
             "tets": model.tet_count, "u_mm": u * 1e3, "angle": float(tip_angles(case)[k]),
             "moving": (float("nan") if quasi else
                        path_len / max(float(np.linalg.norm(u)), 1e-300)),
-            "quasi_static": quasi, "gaps": gaps,
+            "quasi_static": quasi, "gaps": gaps, "scheme": scene.solver.deviatoric,
             "min_j": j, "min_j_t": float(time[j_at]), "pass_mm": depth * 1e3,
             "pass_where": where,
             "turn_back_mm": tip_motion(case, scene.clamp.length)["dz_turn_back_mm"]}
@@ -233,7 +235,8 @@ def main(argv=None) -> int:
                 lines.append(f"- {r['path']}: deepest pass-through at {r['pass_where']}.")
     for a in rows:
         for b in rows:
-            if a is b or a["p_kpa"] != b["p_kpa"] or a["tets"] <= b["tets"]:
+            if (a is b or a["p_kpa"] != b["p_kpa"] or a["tets"] <= b["tets"]
+                    or a["scheme"] != b["scheme"]):
                 continue
             d = float(np.linalg.norm(a["u_mm"] - b["u_mm"]) / np.linalg.norm(b["u_mm"]))
             mag = float(np.linalg.norm(a["u_mm"]) / np.linalg.norm(b["u_mm"]) - 1.0)
