@@ -189,8 +189,8 @@ def main(argv=None) -> int:
         "every frame, read at its last. Tip from the settled state; angle of the bottom centre "
         "line at the tip (from +x toward -z, unwrapped); still moving: the tip's path over "
         f"the last {args.window:g} s of the hold over |u| (0 at rest); min J and the deepest "
-        "pass-through (a surface vertex inside a tet not its own) over the frames up to the hold's end "
-        f"(pass-through: every {args.stride}th and the last).",
+        "pass-through (a surface vertex inside a tet not its own) over the frames up to the "
+        f"hold's end (pass-through: every {args.stride}th and the last).",
         "",
         "| case file | mesh | tets | p [kPa] | hold [s] | tip dx [mm] | tip dz [mm] | |u| [mm] "
         "| angle [deg] | tip z turned back [mm] | still moving | min J (t [s]) | "

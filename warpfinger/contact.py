@@ -291,26 +291,26 @@ class ContactPenalty:
         about 10 nm in a 1 mm tet, well above float32 rounding and below any overlap
         that matters.
         """
-        d = self.model.device
+        d, n = self.model.device, self.model.tet_count
         tets = self.model.tet_indices
-        if "tet_bvh" not in self._scratch:
-            lowers = wp.zeros(self.model.tet_count, dtype=wp.vec3, device=d)
-            uppers = wp.zeros(self.model.tet_count, dtype=wp.vec3, device=d)
-            wp.launch(kc.tet_bounds_kernel, dim=self.model.tet_count,
-                      inputs=[state.particle_q, state.particle_q_lo, tets],
-                      outputs=[lowers, uppers], device=d)
-            self._scratch["tet_bvh"] = wp.Bvh(lowers, uppers)
+        bvh = self._scratch.get("tet_bvh")
+        if bvh is None:
+            lowers = wp.zeros(n, dtype=wp.vec3, device=d)
+            uppers = wp.zeros(n, dtype=wp.vec3, device=d)
         else:
-            bvh = self._scratch["tet_bvh"]
-            wp.launch(kc.tet_bounds_kernel, dim=self.model.tet_count,
-                      inputs=[state.particle_q, state.particle_q_lo, tets],
-                      outputs=[bvh.lowers, bvh.uppers], device=d)
+            lowers, uppers = bvh.lowers, bvh.uppers
+        wp.launch(kc.tet_bounds_kernel, dim=n,
+                  inputs=[state.particle_q, state.particle_q_lo, tets],
+                  outputs=[lowers, uppers], device=d)
+        if bvh is None:
+            bvh = self._scratch["tet_bvh"] = wp.Bvh(lowers, uppers)
+        else:
             bvh.refit()
         self.update(state)
         inside = self._buffer("inside", wp.int32)
         depth = self._buffer("depth", float)
         wp.launch(kc.overlap_kernel, dim=self.vertex_count,
-                  inputs=[self._scratch["tet_bvh"].id, state.particle_q, state.particle_q_lo,
+                  inputs=[bvh.id, state.particle_q, state.particle_q_lo,
                           tets, self._nodes, 1.0e-5, self.mesh.id, self._points, self._rest,
                           self._tris, float(radius), self.exclusion],
                   outputs=[inside, depth], device=d)
