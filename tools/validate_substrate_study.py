@@ -112,7 +112,7 @@ def main(argv=None) -> int:
     sc = base["scene"]
     films = film_keys(args.out / "substrate" / "run")
     claim = next(c for c in base["claims"] if c["id"] == "4")
-    shown = [a for a in (argv if argv is not None else sys.argv[1:])]
+    shown = list(argv if argv is not None else sys.argv[1:])
     if "--note" in shown:
         del shown[shown.index("--note"):shown.index("--note") + 2]
     text = "\n".join([

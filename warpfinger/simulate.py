@@ -83,10 +83,10 @@ class CaseRunner:
 
         if quasi_static is not None and quasi_static != scene.solver.quasi_static:
             # The case files' scene must say how they were made.
-            from warpfinger.scene import scene_from_dict
+            from warpfinger.scene import apply_override, scene_from_dict
 
             data = copy.deepcopy(scene.data)
-            data.setdefault("solver", {})["quasi_static"] = bool(quasi_static)
+            apply_override(data, f"solver.quasi_static={str(bool(quasi_static)).lower()}")
             scene = scene_from_dict(data, name=scene.name, path=scene.path)
         self.scene, self.mesh = scene, mesh
         self.quasi_static = scene.solver.quasi_static
