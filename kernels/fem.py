@@ -39,7 +39,7 @@ Since dv_e/dx_i = V0 cof(F) Dm^-T e_i, both options share one code path: the
 volumetric force is -p_vol dv_e/dx with p_vol = U'(J_e) or pbar_e.
 
 Deviatoric term, two options (``deviatoric``): ``element``, W_dev(F_e) per tet as above,
-or ``edge``, W_dev of the edge-smoothed F_k (``warpfinger.smoothing``), in three passes:
+or ``edge``, W_dev of the edge-smoothed F_k (``warpfinger.fem.smoothing``), in three passes:
 ``tet_gradient_scatter_kernel`` (F_e into the six edge sums, fused with pass A),
 ``edge_stress_kernel`` (P_k per edge) and ``tet_force_smoothed_kernel`` (each tet's forces
 with the mean of its edges' P_k in place of P(F_e)).
@@ -332,7 +332,7 @@ def tet_force_metric_kernel(
     wp.atomic_add(f, l, f3)
 
 
-# --- Edge-smoothed deviatoric strain (``deviatoric = "edge"``, warpfinger.smoothing) -------
+# --- Edge-smoothed deviatoric strain (``deviatoric = "edge"``, warpfinger.fem.smoothing) -------
 
 
 @wp.kernel

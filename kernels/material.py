@@ -30,7 +30,7 @@ small-strain Poisson ratio nu is matched by
 
     mu0 = 2 C10,   K = 2 mu0 (1 + nu) / (3 (1 - 2 nu)).
 
-(Host helpers: ``warpfinger.material.bulk_modulus``.)
+(Host helpers: ``warpfinger.fem.material.bulk_modulus``.)
 
 Why the split form. W_dev depends on F only through the isochoric invariant
 I1b, which is invariant under F -> s F, so all volume change is carried by

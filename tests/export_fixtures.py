@@ -28,7 +28,7 @@ FREE_BEND_RAD = 0.5 * math.pi
 @lru_cache(maxsize=1)
 def coarse_finger():
     """(scene, mesh) of the default finger at 6 mm."""
-    from warpfinger.mesher import build_mesh
+    from warpfinger.geometry.mesher import build_mesh
     from warpfinger.scene import load_scene
 
     scene = load_scene("pneunet", ["mesh.max_size_mm=6"])
@@ -84,7 +84,7 @@ def _surface(mesh):
 
 def case_arrays(name: str, frames: int = 11) -> dict:
     """The arrays of one synthetic case, keyed as in docs/run-format.md."""
-    from warpfinger.mesh import cavity_volumes
+    from warpfinger.geometry.mesh import cavity_volumes
 
     scene, mesh = coarse_finger()
     geo = scene.geometry

@@ -12,7 +12,7 @@ tested with known answers:
   curvature; the bottom face shortens slightly with bending so strain sensors read
   something. Three level cases (4, 10, 19 kPa) and one random schedule.
 - :func:`cantilever_line`: the bottom line of a small-deflection Euler-Bernoulli beam
-  from its deflection w(s) and slope w'(s) (closed forms in :mod:`warpfinger.theory`).
+  from its deflection w(s) and slope w'(s) (closed forms in :mod:`warpfinger.sensing.theory`).
 
 Cases carry the built-in scene's TOML (as the current scene code writes it), a coarse
 box mesh that moves with the bottom line, and every key docs/run-format.md lists.
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from warpfinger.schedule import PressurizeHoldRelease, RandomSteps
+from warpfinger.run.schedule import PressurizeHoldRelease, RandomSteps
 
 L, K, W, H = 0.118, 0.012, 0.015, 0.026          # finger length, clamp, width, height [m]
 FRAME_RATE = 100.0                               # [Hz]

@@ -85,9 +85,9 @@ def test_figures_are_png_images(swept):
 def test_readout_weights_reproduce_the_reported_fit(run_dir, swept):
     # The best.json readout (degree 1) applied to fresh sensor readings gives the scores
     # that results.csv reports for the held-out schedule.
-    from warpfinger.readout import r2_score
-    from warpfinger.runs import load_run
-    from warpfinger.sweep import data_from_run
+    from warpfinger.sensing.readout import r2_score
+    from warpfinger.run.runs import load_run
+    from warpfinger.study.sweep import data_from_run
 
     best = json.loads((swept / "best.json").read_text())["best"]
     data = data_from_run(load_run(run_dir))
@@ -125,7 +125,7 @@ def test_bad_input_gives_one_line(tmp_path, run_dir):
     empty.mkdir()
     mixed = tmp_path / "mixed"
     sr.write_finger_run(mixed, levels_kpa=(4.0, 10.0), random_seed=None)
-    from warpfinger.schedule import PressurizeHoldRelease
+    from warpfinger.run.schedule import PressurizeHoldRelease
 
     sched = PressurizeHoldRelease(level=19e3)
     sr.finger_case(mixed, "p19kPa", "level", sched, 1.5, level_pa=19e3, spacing=0.5e-3)
@@ -156,9 +156,9 @@ def test_rrd_holds_the_scores_and_chosen_sites_of_results_csv(run_dir, tmp_path)
     from rerun.chunk import RrdReader
 
     from test_export_rerun import read_rrd
-    from warpfinger.runs import load_run
-    from warpfinger.sensors import line_positions
-    from warpfinger.sweep import data_from_run
+    from warpfinger.run.runs import load_run
+    from warpfinger.sensing.sensors import line_positions
+    from warpfinger.study.sweep import data_from_run
 
     out, rrd = tmp_path / "o", tmp_path / "deep" / "sweep.rrd"
     assert main(["sweep", str(run_dir), "--out", str(out), "--quiet", "--no-figures",

@@ -1,4 +1,4 @@
-"""Self-contact (warpfinger.contact, kernels/contact.py) against closed forms and invariants.
+"""Self-contact (warpfinger.fem.contact, kernels/contact.py) against closed forms and invariants.
 
 The geometry, the energy and its gradient, momentum, two blocks pressed together by a
 known force, energy behaviour through an undamped impact, the time-step bound, the scene
@@ -13,14 +13,14 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpfinger.contact import ContactPenalty
+from warpfinger.fem.contact import ContactPenalty
 from warpfinger.errors import SceneError
 from warpfinger.kernels import contact as kc
-from warpfinger.mesh import TetMesh, boundary_faces, orient_tets
-from warpfinger.mesher import _KUHN
-from warpfinger.model import build_model
+from warpfinger.geometry.mesh import TetMesh, boundary_faces, orient_tets
+from warpfinger.geometry.mesher import _KUHN
+from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SolverExplicit
+from warpfinger.solvers.explicit import SolverExplicit
 
 wp.init()
 U32 = 2.0**-24
@@ -336,7 +336,7 @@ def test_scene_contact_section():
     assert c.enabled and c.thickness == 2e-4 and c.exclusion == 5e-4
     # The skin is thin against the 2.5 mm gaps between chambers (GEOMETRY.md).
     assert c.thickness <= 0.2e-3 and c.thickness < s.geometry.gap / 10
-    model = build_model(s, __import__("warpfinger.mesher", fromlist=["x"]).build_mesh(
+    model = build_model(s, __import__("warpfinger.geometry.mesher", fromlist=["x"]).build_mesh(
         load_scene("pneunet", ["mesh.max_size_mm=8", "mesh.min_layers=1"])))
     contact = ContactPenalty.from_config(model, c)
     # kappa = factor K / delta [Pa/m]: K = 1.5698 MPa, factor 0.25, delta 0.2 mm.
@@ -373,7 +373,7 @@ COARSE = ["mesh.max_size_mm=6", "mesh.min_layers=1"]  # 5,892 tets, 2 mm cells
 
 
 def finger(*overrides):
-    from warpfinger.mesher import build_mesh
+    from warpfinger.geometry.mesher import build_mesh
 
     scene = load_scene("pneunet", [*COARSE, *overrides])
     mesh = build_mesh(scene)
@@ -386,7 +386,7 @@ def test_contact_changes_nothing_below_the_touch_pressure():
     # Ramp to 1.5 kPa in 20 ms from rest: the walls stay over 1.5 mm apart (measured),
     # beyond thickness + dt_margin, so no pair is active or near: the contact pass adds
     # nothing and the step bound is the elastic one, and the trajectories agree bit for bit.
-    from warpfinger.gaps import gap_pairs
+    from warpfinger.geometry.gaps import gap_pairs
 
     scene, mesh, model, contact = finger()
     runs = {}
@@ -424,8 +424,8 @@ def test_coarse_finger_quasi_static_walls_touch_and_hold():
     # walls; settled under gravity, then relaxed at 4 and 10 kPa (measured: the gaps
     # close between 6 and 10 kPa on this mesh). Without contact five of the six gaps
     # pass through by 10 kPa (measured openings down to -1.7 mm in a 0.5 s ramp).
-    from warpfinger.gaps import gap_pairs
-    from warpfinger.probes import make_probes
+    from warpfinger.geometry.gaps import gap_pairs
+    from warpfinger.sensing.probes import make_probes
 
     scene, mesh, model, contact = finger()
     solver = SolverExplicit(model, scene.solver, contact=contact)
@@ -462,7 +462,7 @@ def test_coarse_finger_transient_ramp_to_16_kpa():
     # (This one-element-thick mesh stops short of 19 kPa: the floor of the first gap is a
     # single element across, and it folds onto the wall. 19 and 30 kPa are checked at the
     # default resolution by tools/validate_contact.py, see VALIDATION.md.)
-    from warpfinger.probes import make_probes
+    from warpfinger.sensing.probes import make_probes
 
     scene, mesh, model, contact = finger()
     solver = SolverExplicit(model, scene.solver, contact=contact)

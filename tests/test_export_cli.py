@@ -78,7 +78,7 @@ def test_vtk_needs_the_volume_arrays(tmp_path, capsys):
 
 
 def test_interrupt_leaves_no_partial_file(run_dir, tmp_path, monkeypatch, capsys):
-    from warpfinger import export_usd
+    from warpfinger.export import usd
 
     calls = {"n": 0}
     original = export_usd.ExporterUSD.add_frame
@@ -110,7 +110,7 @@ def _render_tool():
 def test_render_finger_draws_the_peak_pressure_frame(run_dir, tmp_path, capsys):
     from matplotlib.image import imread
 
-    from warpfinger.runs import load_case
+    from warpfinger.run.runs import load_case
 
     tool = _render_tool()
     case = load_case(run_dir / "p19kPa.npz")

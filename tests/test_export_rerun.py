@@ -18,10 +18,10 @@ from export_fixtures import make_run
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
 
-from warpfinger.export_frames import ExportError, case_frames, case_info  # noqa: E402
-from warpfinger.export_rerun import (ExporterRerun, export_run_rerun, grpc_url,  # noqa: E402
+from warpfinger.export.frames import ExportError, case_frames, case_info  # noqa: E402
+from warpfinger.export.rerun import (ExporterRerun, export_run_rerun, grpc_url,  # noqa: E402
                                      log_sweep)
-from warpfinger.runs import load_run  # noqa: E402
+from warpfinger.run.runs import load_run  # noqa: E402
 
 ENTITY_LEAVES = {"surface", "sensors", "paper_points", "tip", "tip_path", "plots/pressure_kpa",
                  "plots/tip_mm", "plots/deflection_mm", "plots/bend_deg"}
@@ -110,11 +110,11 @@ def test_scalar_series_match_the_case(run, recording):
 
 
 def test_bend_series_is_the_end_tangent_bend_of_sensors_py(run, recording):
-    # The bend plot is warpfinger.sensors' bend: the change of the angle between the
+    # The bend plot is warpfinger.sensing.sensors' bend: the change of the angle between the
     # bottom line's tangents at the sensor's two ends, theta(x + l/2) - theta(x - l/2).
     from export_fixtures import FREE_BEND_RAD, coarse_finger
 
-    from warpfinger.sensors import sensor_signals as read
+    from warpfinger.sensing.sensors import sensor_signals as read
 
     _, rows = recording
     case = next(c for c in run if c.name == "p19kPa")

@@ -10,10 +10,10 @@ from export_fixtures import make_run
 pxr = pytest.importorskip("pxr")
 from pxr import Gf, Sdf, Usd, UsdGeom, UsdValidation  # noqa: E402
 
-from warpfinger.export_frames import (ExportError, case_frames, case_info,  # noqa: E402
+from warpfinger.export.frames import (ExportError, case_frames, case_info,  # noqa: E402
                                       colour_map, sample_line)
-from warpfinger.export_usd import ExporterUSD, export_case_usd  # noqa: E402
-from warpfinger.runs import load_run  # noqa: E402
+from warpfinger.export.usd import ExporterUSD, export_case_usd  # noqa: E402
+from warpfinger.run.runs import load_run  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -178,7 +178,7 @@ def test_interrupted_export_leaves_no_file(run, tmp_path):
 
 
 def test_interrupted_write_keeps_the_old_file(run, tmp_path, monkeypatch):
-    import warpfinger.export_usd as export_usd
+    import warpfinger.export.usd as export_usd
 
     case = next(c for c in run if c.name == "p19kPa")
     old = export_case_usd(case, tmp_path)
@@ -207,7 +207,7 @@ def test_bad_arguments_give_one_message(tmp_path):
 def test_streaming_with_the_fields_simulate_has(run, tmp_path):
     # What `simulate` can give while running: no colour scale, settled shape = frame 0,
     # no paper points; frames handed over one at a time from its own arrays.
-    from warpfinger.export_frames import CaseInfo, Frame
+    from warpfinger.export.frames import CaseInfo, Frame
 
     case = next(c for c in run if c.name == "p19kPa")
     info = CaseInfo(name="p19kPa", frame_rate=100.0, surface_faces=case["surface_faces"],

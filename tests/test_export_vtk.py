@@ -7,9 +7,9 @@ from export_fixtures import make_run, pressure_schedule, stretch_gradient
 
 meshio = pytest.importorskip("meshio")
 
-from warpfinger.export_frames import ExportError, case_frames, case_info  # noqa: E402
-from warpfinger.export_vtk import ExporterVTK, export_case_vtk, read_pvd  # noqa: E402
-from warpfinger.runs import load_run  # noqa: E402
+from warpfinger.export.frames import ExportError, case_frames, case_info  # noqa: E402
+from warpfinger.export.vtk import ExporterVTK, export_case_vtk, read_pvd  # noqa: E402
+from warpfinger.run.runs import load_run  # noqa: E402
 
 F32 = np.finfo(np.float32).eps
 

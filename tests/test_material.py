@@ -2,7 +2,7 @@
 
 Checks the float32 Warp stress against the gradient of the float32 Warp energy
 (wp.Tape), against a float64 finite difference of an independent numpy energy,
-against the closed-form uniaxial responses in warpfinger.material, and against
+against the closed-form uniaxial responses in warpfinger.fem.material, and against
 the rest-state and frame-indifference identities.
 
 Tolerances. Every float32 comparison uses ``f32_error_bound``: a first-order,
@@ -19,7 +19,7 @@ import pytest
 import warp as wp
 
 from warpfinger.kernels import material as mk
-from warpfinger.material import (
+from warpfinger.fem.material import (
     bulk_modulus,
     uniaxial_nominal_stress_compressible,
     uniaxial_nominal_stress_incompressible,
@@ -331,7 +331,7 @@ def _lateral_residual_bound(lam, lt, params):
     """|P22| allowed at brentq's root: |dP22/dlt| (xtol + rtol lt) + 2 float64 rounding.
 
     brentq returns lt within xtol + rtol |lt| of the root (xtol = 1e-15,
-    rtol = 4 eps64 in warpfinger.material); rounding of P22 itself is the float32
+    rtol = 4 eps64 in warpfinger.fem.material); rounding of P22 itself is the float32
     bound rescaled by u64/u32 (same operation structure), counted for the
     evaluation at the root and the one that decided the bracket.
     """

@@ -1,10 +1,10 @@
 """Host (numpy) Yeoh stress used by the exports: PK1 is the energy's gradient, Cauchy and
-von Mises follow from it, and the uniaxial closed form of warpfinger.material agrees."""
+von Mises follow from it, and the uniaxial closed form of warpfinger.fem.material agrees."""
 
 import numpy as np
 import pytest
 
-from warpfinger.material import (
+from warpfinger.fem.material import (
     bulk_modulus,
     principal_stretches,
     uniaxial_pk1_components,

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from warpfinger.cli import main
-from warpfinger.measured import (Calibration, MeasuredError, align, load_manifest,
+from warpfinger.sensing.measured import (Calibration, MeasuredError, align, load_manifest,
                                  read_dlc_csv, read_sensor_csv, sweep_data)
-from warpfinger.sweep import run_sweep
+from warpfinger.study.sweep import run_sweep
 
 FPS, SENSOR_HZ, MM_PER_PX = 30.0, 300.0, 0.2
 U0, V0 = 320.0, 40.0                     # tip pixel at rest: image x right, y down

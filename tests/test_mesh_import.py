@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from warpfinger.errors import MeshError
-from warpfinger.mesh import face_area_vectors, open_edge_count, save_mesh
-from warpfinger.mesher import build_mesh
+from warpfinger.geometry.mesh import face_area_vectors, open_edge_count, save_mesh
+from warpfinger.geometry.mesher import build_mesh
 from warpfinger.scene import scene_from_dict
 
 gmsh = pytest.importorskip("gmsh")

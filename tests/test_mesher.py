@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from warpfinger.geometry import pneunet_volumes
-from warpfinger.mesh import TET_FACES, face_area_vectors, open_edge_count
-from warpfinger.mesher import build_mesh
+from warpfinger.geometry.boxes import pneunet_volumes
+from warpfinger.geometry.mesh import TET_FACES, face_area_vectors, open_edge_count
+from warpfinger.geometry.mesher import build_mesh
 from warpfinger.scene import load_scene, scene_from_dict
 
 # Float64 volume sums over ~1e4 tets of ~1e-9 m^3: relative round-off well under 1e-12.
@@ -44,7 +44,7 @@ def test_volumes_exact_for_other_fingers(pneunet_tables, edits, h_mm):
     scene = scene_from_dict(pneunet_tables)
     mesh = build_mesh(scene)
     solid, cavity = pneunet_volumes(scene.geometry)
-    # Closed form of GEOMETRY.md's construction (warpfinger.geometry.pneunet_volumes).
+    # Closed form of GEOMETRY.md's construction (warpfinger.geometry.boxes.pneunet_volumes).
     assert mesh.tet_volumes().sum() == pytest.approx(solid, rel=VOLUME_RTOL)
     assert mesh.cavity_volumes().sum() == pytest.approx(cavity, rel=VOLUME_RTOL)
     assert mesh.cavity_count == 1

@@ -21,16 +21,16 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpfinger import reference_numpy as rn
-from warpfinger.batch import batch_meshes, build_batch, run_pressure_steps
-from warpfinger.cases import plan_cases
+from warpfinger.fem import reference_numpy as rn
+from warpfinger.fem.batch import batch_meshes, build_batch, run_pressure_steps
+from warpfinger.run.cases import plan_cases
 from warpfinger.kernels import fem
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.runs import load_run
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.run.runs import load_run
 from warpfinger.scene import load_scene
-from warpfinger.simulate import simulate
-from warpfinger.solver_explicit import _VOLUMETRIC, SolverExplicit
+from warpfinger.run.simulate import simulate
+from warpfinger.solvers.explicit import _VOLUMETRIC, SolverExplicit
 
 wp.init()
 U32 = 2.0**-24

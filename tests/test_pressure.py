@@ -16,12 +16,12 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpfinger.mesh import (TetMesh, boundary_faces, cavity_volumes, face_area_vectors,
+from warpfinger.geometry.mesh import (TetMesh, boundary_faces, cavity_volumes, face_area_vectors,
                              open_edge_count)
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SolverExplicit
+from warpfinger.solvers.explicit import SolverExplicit
 
 wp.init()
 U32 = 2.0**-24  # float32 unit roundoff

@@ -4,11 +4,11 @@ finger bends toward its bottom face, more with more pressure (coarse mesh, conta
 import numpy as np
 import pytest
 
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.probes import make_probes
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SolverExplicit
+from warpfinger.solvers.explicit import SolverExplicit
 
 TOL = 1e-3
 

@@ -4,7 +4,7 @@ fits from sufficient statistics, R^2 and RMSE definitions, and grouped folds."""
 import numpy as np
 import pytest
 
-from warpfinger.readout import (DEFAULT_ALPHAS, BlockStats, ReadoutError, fit_ridge,
+from warpfinger.sensing.readout import (DEFAULT_ALPHAS, BlockStats, ReadoutError, fit_ridge,
                                 fit_ridge_cv, group_folds, polynomial_features,
                                 polynomial_terms, r2_score, ridge_from_stats, rmse,
                                 sse_from_stats, time_blocks)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from warpfinger.cli import main
-from warpfinger.reproduce import (LEVELS_KPA, ReproduceError, StudyOptions, check_claims,
+from warpfinger.study.reproduce import (LEVELS_KPA, ReproduceError, StudyOptions, check_claims,
                                   run_study, study_scene)
-from warpfinger.runs import load_case
+from warpfinger.run.runs import load_case
 
 SECTIONS = ("## Claims", "## Setup", "## Deformed shapes (paper Fig. 3d-f)",
             "## The tip from points 2-5 (paper Fig. 6 and 7)", "## Held out: the honest gap",
@@ -131,7 +131,7 @@ def test_adding_a_sensor_to_the_best_set_never_lowers_least_squares_r2(study):
     out, summary = study
     # Least squares projects y onto the span of [1, S]; adding a column c gives a larger
     # span, so SSE(S + c) <= SSE(S) and R^2 cannot fall (up to rounding, ~1e-12).
-    from warpfinger.sweep import data_from_run
+    from warpfinger.study.sweep import data_from_run
 
     cases = [load_case(out / "run" / f"{c['name']}.npz") for c in summary["scene"]["cases"]]
     data = data_from_run(cases, kind="deflection")
@@ -262,7 +262,7 @@ def test_substrate_flag_without_a_substrate_model_says_so(tmp_path, monkeypatch)
 def test_substrate_comparison_in_claims_and_report(study):
     import copy
 
-    from warpfinger.report import report_markdown
+    from warpfinger.study.report import report_markdown
 
     _, summary = study
     # A variant whose bottom face stretches half as much (what an inextensible film does):
@@ -307,7 +307,7 @@ class _ArcCase:
 
 
 def test_tip_motion_measures_how_far_a_curling_tip_turns_back():
-    from warpfinger.reproduce import TURN_BACK, _turn_back_text, tip_motion
+    from warpfinger.study.reproduce import TURN_BACK, _turn_back_text, tip_motion
 
     # Tip of an arc of length L at angle t: z = -L (1 - cos t) / t, lowest where its
     # derivative vanishes, t sin t = 1 - cos t: t* = 2.3311 rad (133.6 deg). Curled to

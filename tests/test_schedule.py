@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from warpfinger.schedule import (
+from warpfinger.run.schedule import (
     Constant,
     PressurizeHoldRelease,
     RandomSteps,

@@ -9,7 +9,7 @@ ones, bounded below in terms of delta = kappa dx (dx the sample spacing).
 import numpy as np
 import pytest
 
-from warpfinger.sensors import (SensorError, add_noise, axial_strain, bend_angle,
+from warpfinger.sensing.sensors import (SensorError, add_noise, axial_strain, bend_angle,
                                 build_candidates, candidate_sites, paper_points_x,
                                 point_displacement, sensor_fits, sensor_signals)
 

@@ -11,11 +11,11 @@ import time
 import numpy as np
 import pytest
 
-from warpfinger.cases import plan_cases
+from warpfinger.run.cases import plan_cases
 from warpfinger.errors import WarpfingerError
-from warpfinger.runs import REQUIRED, load_case, load_run
+from warpfinger.run.runs import REQUIRED, load_case, load_run
 from warpfinger.scene import load_scene
-from warpfinger.simulate import simulate
+from warpfinger.run.simulate import simulate
 
 COARSE = ["mesh.max_size_mm=5", "mesh.min_layers=1"]
 DURATION = 0.05   # s: 6 frames at 100 Hz
@@ -70,7 +70,7 @@ def test_clamp_reaction_balances_the_weight(tmp_path):
     # Error bound: each clamped node's float32 elastic force carries rounding of about
     # 2^-23 K h^2 (stress K (J - 1) at J ~ 1, times an element face h^2), added over the
     # clamped nodes; plus the relaxation tolerance, 1e-4 of the load (simulate.RELAX_TOL).
-    from warpfinger.mesher import build_mesh
+    from warpfinger.geometry.mesher import build_mesh
 
     fixed = build_mesh(scene).fixed_nodes.size
     noise = fixed * 2.0**-23 * scene.material.bulk * scene.mesh.max_size**2
@@ -122,8 +122,8 @@ def test_second_run_adds_its_cases_to_the_summary(beam_run, tmp_path):
 
 
 def test_blow_up_keeps_good_frames_and_names_the_step(tmp_path, monkeypatch):
-    from warpfinger.simulate import CaseRunner
-    from warpfinger.solver_explicit import SolverExplicit
+    from warpfinger.run.simulate import CaseRunner
+    from warpfinger.solvers.explicit import SolverExplicit
 
     scene = load_scene("cantilever", COARSE)
     real_dt, real_settle = SolverExplicit.stable_dt, CaseRunner.settle
@@ -156,7 +156,7 @@ def test_blow_up_keeps_good_frames_and_names_the_step(tmp_path, monkeypatch):
 
 _ORPHAN_PARENT = """
 import multiprocessing, os, sys, time
-from warpfinger.simulate import exit_with_parent
+from warpfinger.run.simulate import exit_with_parent
 
 def child(parent):
     exit_with_parent(parent, period=0.05)

@@ -1,4 +1,4 @@
-"""The explicit solver (warpfinger.solver_explicit, kernels/fem.py) against closed forms.
+"""The explicit solver (warpfinger.solvers.explicit, kernels/fem.py) against closed forms.
 
 Energy and forces (forces are minus the gradient of the discrete energy, both volumetric
 options), homogeneous uniaxial tension against the compressible Yeoh closed form, the
@@ -20,13 +20,13 @@ import warp as wp
 from scipy.optimize import brentq
 
 from warpfinger.kernels import fem
-from warpfinger.material import uniaxial_nominal_stress_compressible
-from warpfinger.mesher import build_mesh
-from warpfinger.model import DOF_ALL, build_model
+from warpfinger.fem.material import uniaxial_nominal_stress_compressible
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import DOF_ALL, build_model
 from warpfinger.scene import load_scene
-from warpfinger.smoothing import edge_domains
-from warpfinger.solver_explicit import DEFAULT_CFL, SimulationError, SolverExplicit
-from warpfinger.solver_static import SolverStatic
+from warpfinger.fem.smoothing import edge_domains
+from warpfinger.solvers.explicit import DEFAULT_CFL, SimulationError, SolverExplicit
+from warpfinger.solvers.static import SolverStatic
 
 wp.init()
 U32 = 2.0**-24  # float32 unit roundoff
@@ -232,7 +232,7 @@ def test_uniaxial_tension_matches_compressible_closed_form(volumetric):
         lt = state.positions()[side, 1].mean() / L
         P_ref, lt_ref = uniaxial_nominal_stress_compressible(lam, m.c10, m.c20, m.c30, m.bulk)
         # Reference: P11 = 2 W1 J^(-2/3) (lam^2 - lt^2) / lam with P22(lam, lt) = 0
-        # (warpfinger.material). Relaxed to 1e-6; the brief asks for 1 %.
+        # (warpfinger.fem.material). Relaxed to 1e-6; the brief asks for 1 %.
         assert P11 == pytest.approx(P_ref, rel=1e-3)
         assert lt == pytest.approx(lt_ref, rel=1e-4)
         # Homogeneous: every node where F X puts it.

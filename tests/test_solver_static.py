@@ -1,4 +1,4 @@
-"""The Newton static solver (warpfinger.solver_static) against derivatives and the relaxation.
+"""The Newton static solver (warpfinger.solvers.static) against derivatives and the relaxation.
 
 Its tangent is checked against central differences of its residual, its residual against
 central differences of its energy, its residual against the Warp force kernels, and its
@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warpfinger.contact import ContactPenalty
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.probes import make_probes
+from warpfinger.fem.contact import ContactPenalty
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SimulationError, SolverExplicit
-from warpfinger.solver_static import SolverStatic
+from warpfinger.solvers.explicit import SimulationError, SolverExplicit
+from warpfinger.solvers.static import SolverStatic
 
 wp.init()
 
@@ -216,7 +216,7 @@ def test_same_numbers_twice_and_bad_input():
 def test_closest_weights_match_the_kernel_and_the_distance():
     from tests.test_contact import _closest_kernel, point_triangle_distance
 
-    from warpfinger.solver_static import closest_weights
+    from warpfinger.solvers.static import closest_weights
 
     rng = np.random.default_rng(3)
     n = 400
@@ -242,7 +242,7 @@ def test_closest_weights_match_the_kernel_and_the_distance():
 
 def test_scene_equilibrium_selects_the_method():
     from warpfinger.errors import SceneError, WarpfingerError
-    from warpfinger.simulate import CaseRunner
+    from warpfinger.run.simulate import CaseRunner
 
     coarse = ["mesh.max_size_mm=8", "mesh.min_layers=1", "contact.enabled=false"]
     runs = {}
@@ -258,9 +258,9 @@ def test_scene_equilibrium_selects_the_method():
 
 
 def test_quasi_static_frames_by_newton_are_linear_in_a_small_load(tmp_path):
-    from warpfinger.cases import plan_cases
-    from warpfinger.runs import load_case
-    from warpfinger.simulate import simulate
+    from warpfinger.run.cases import plan_cases
+    from warpfinger.run.runs import load_case
+    from warpfinger.run.simulate import simulate
 
     scene = load_scene("cantilever", ["mesh.max_size_mm=5", "mesh.min_layers=1"])
     summary = simulate(scene, plan_cases(scene, levels=[2e-5]), tmp_path, duration=0.05,
@@ -281,9 +281,9 @@ def test_quasi_static_frames_by_newton_are_linear_in_a_small_load(tmp_path):
 
 
 def test_a_frame_past_a_limit_point_is_relaxed(tmp_path, monkeypatch):
-    from warpfinger.cases import plan_cases
-    from warpfinger.simulate import simulate
-    from warpfinger.solver_static import NewtonFailure
+    from warpfinger.run.cases import plan_cases
+    from warpfinger.run.simulate import simulate
+    from warpfinger.solvers.static import NewtonFailure
 
     real = SolverStatic.solve
 

@@ -11,12 +11,12 @@ from scipy.optimize import brentq
 
 from warpfinger.errors import SceneError
 from warpfinger.kernels import xpbd as kx
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.probes import make_probes
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SimulationError, SolverExplicit
-from warpfinger.solver_xpbd import SolverXPBD, greedy_colours
+from warpfinger.solvers.explicit import SimulationError, SolverExplicit
+from warpfinger.solvers.xpbd import SolverXPBD, greedy_colours
 
 wp.init()
 U32 = 2.0**-24  # float32 unit roundoff
@@ -74,7 +74,7 @@ def test_deviatoric_constraint_gradient_matches_finite_differences():
 
 
 def test_nodal_volume_constraint_gradient_matches_finite_differences():
-    from warpfinger.solver_xpbd import _Stars
+    from warpfinger.solvers.xpbd import _Stars
 
     _, model = stretched_cube(1.0)
     model.free_constraints()
@@ -283,8 +283,8 @@ def test_finger_at_the_end_of_a_hold_with_contact_converges_to_explicit():
     (xpbd_cfl 0.25, 0.125).
     The CI version of ``tools/validate_xpbd.py --part hold`` (VALIDATION.md: 6 mm at 4, 10
     and 19 kPa within 3 % at 0.25)."""
-    from warpfinger.cases import plan_cases
-    from warpfinger.contact import ContactPenalty
+    from warpfinger.run.cases import plan_cases
+    from warpfinger.fem.contact import ContactPenalty
 
     scene = load_scene("pneunet", ["mesh.max_size_mm=8", "mesh.min_layers=1",
                                    "pressure.ramp_s=0.1", "pressure.hold_s=0.3",
@@ -387,7 +387,7 @@ def test_scene_keys_validated():
 def test_two_blocks_pressed_by_a_known_force():
     from test_contact import moved, two_blocks  # the explicit solver's contact fixture
 
-    from warpfinger.contact import ContactPenalty
+    from warpfinger.fem.contact import ContactPenalty
 
     scene, mesh, model, n_a = two_blocks(1.0e-3)
     X = model.rest_positions_np

@@ -1,14 +1,14 @@
-"""Sensor substrate (warpfinger.substrate): energy, closed-form tension, effect on the finger."""
+"""Sensor substrate (warpfinger.fem.substrate): energy, closed-form tension, effect on the finger."""
 
 import numpy as np
 import pytest
 
 from warpfinger.errors import SceneError
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
-from warpfinger.sensors import axial_strain, paper_points_x
-from warpfinger.substrate import SubstrateError, SubstrateStrip
+from warpfinger.sensing.sensors import axial_strain, paper_points_x
+from warpfinger.fem.substrate import SubstrateError, SubstrateStrip
 
 COARSE = ["mesh.max_size_mm=6", "mesh.min_layers=1"]
 
@@ -112,7 +112,7 @@ def test_uniform_stretch_carries_e_t_w_strain(finger):
 
 def test_time_step_bound_covers_the_bars(finger):
     _, _, model, sub = finger
-    from warpfinger.solver_explicit import SolverExplicit
+    from warpfinger.solvers.explicit import SolverExplicit
 
     state = model.state()
     solver = SolverExplicit(model, None)
@@ -149,7 +149,7 @@ def test_strip_off_the_face_is_one_error(finger):
 
 def test_case_runner_bonds_the_films_only_when_enabled():
     from warpfinger.errors import WarpfingerError
-    from warpfinger.simulate import CaseRunner
+    from warpfinger.run.simulate import CaseRunner
 
     for on in (False, True):
         scene = load_scene("pneunet", [*COARSE, f"substrate.enabled={str(on).lower()}"])
@@ -164,8 +164,8 @@ def test_case_runner_bonds_the_films_only_when_enabled():
 
 @pytest.mark.slow
 def test_film_holds_the_bottom_face_strain_under_pressure():
-    from warpfinger.probes import make_probes
-    from warpfinger.solver_explicit import SolverExplicit
+    from warpfinger.sensing.probes import make_probes
+    from warpfinger.solvers.explicit import SolverExplicit
 
     # Coarse finger from rest under gravity and 4 kPa (the gaps stay open: contact off),
     # quasi-static. The bare bottom face strains by 1-4 % at the sensors as the finger

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 import synthetic_runs as sr
-from warpfinger.readout import DEFAULT_ALPHAS, fit_ridge, fit_ridge_cv, r2_score, time_blocks
-from warpfinger.runs import load_run
-from warpfinger.sensors import Candidates
-from warpfinger.sweep import (Evaluator, SweepData, SweepError, data_from_run, run_sweep)
-from warpfinger.sweep_report import best_summary
+from warpfinger.sensing.readout import DEFAULT_ALPHAS, fit_ridge, fit_ridge_cv, r2_score, time_blocks
+from warpfinger.run.runs import load_run
+from warpfinger.sensing.sensors import Candidates
+from warpfinger.study.sweep import (Evaluator, SweepData, SweepError, data_from_run, run_sweep)
+from warpfinger.study.sweep_report import best_summary
 
 
 def make_data(signals, targets, kinds=None):
@@ -236,7 +236,7 @@ def test_noise_is_reproducible_per_seed(finger_run):
 
 def test_mismatched_run_directory_is_one_clear_error(tmp_path):
     sr.write_finger_run(tmp_path, levels_kpa=(4.0, 10.0), random_seed=None)
-    from warpfinger.schedule import PressurizeHoldRelease
+    from warpfinger.run.schedule import PressurizeHoldRelease
 
     sched = PressurizeHoldRelease(level=19e3)
     sr.finger_case(tmp_path, "p19kPa", "level", sched, sched.duration_s, level_pa=19e3,

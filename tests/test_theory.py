@@ -1,6 +1,6 @@
 """Euler-Bernoulli tip weights against closed forms, and fitted readout weights against theory.
 
-References: the clamped-beam solutions of warpfinger.theory (w = F s^2 (3a - s) / (6 EI)
+References: the clamped-beam solutions of warpfinger.sensing.theory (w = F s^2 (3a - s) / (6 EI)
 for a point load at a, q (s^4 - 4 L s^3 + 6 L^2 s^2) / (24 EI) for a uniform load), and
 w(L_f) = integral_0^L_f (L_f - s) kappa(s) ds (PAPER.md).
 """
@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from synthetic_runs import cantilever_line
-from warpfinger.readout import fit_ridge
-from warpfinger.sensors import sensor_signals
-from warpfinger.theory import (TheoryError, beam_linear_load, beam_point_load,
+from warpfinger.sensing.readout import fit_ridge
+from warpfinger.sensing.sensors import sensor_signals
+from warpfinger.sensing.theory import (TheoryError, beam_linear_load, beam_point_load,
                                beam_uniform_load, curvature_formula, deflection_formula,
                                fd_curvature_formula, fd_deflection_formula, tip_deflection)
 
@@ -275,8 +275,8 @@ def _physics_device():
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("warpfinger.simulate") is None,
-                    reason="warpfinger.simulate not written yet")
+@pytest.mark.skipif(importlib.util.find_spec("warpfinger.run.simulate") is None,
+                    reason="warpfinger.run.simulate not written yet")
 def test_theory_on_simulated_cantilever(tmp_path):
     # HOOK: the small-deflection cantilever scene, simulated coarsely under a constant tip
     # load (quasi-static frames). Its curvature is linear, for which the theory weights of
@@ -287,11 +287,11 @@ def test_theory_on_simulated_cantilever(tmp_path):
     import importlib
 
     device = _physics_device()
-    sim = importlib.import_module("warpfinger.simulate")
-    from warpfinger.cases import CaseSpec
-    from warpfinger.runs import load_run
+    sim = importlib.import_module("warpfinger.run.simulate")
+    from warpfinger.run.cases import CaseSpec
+    from warpfinger.run.runs import load_run
     from warpfinger.scene import load_scene
-    from warpfinger.schedule import Constant
+    from warpfinger.run.schedule import Constant
 
     scene = load_scene("cantilever", ["mesh.max_size_mm=2.5", "mesh.min_layers=2"])
     force = max(scene.tip_load.levels)

@@ -66,9 +66,9 @@ class WarpExplicit:
 
     def __init__(self, scene, mesh, *, contact: bool = False, legacy: bool = False,
                  deviatoric: str | None = None):
-        from warpfinger.contact import ContactPenalty
-        from warpfinger.model import build_model
-        from warpfinger.solver_explicit import SolverExplicit
+        from warpfinger.fem.contact import ContactPenalty
+        from warpfinger.fem.model import build_model
+        from warpfinger.solvers.explicit import SolverExplicit
 
         self.model = build_model(scene, mesh)
         cp = ContactPenalty.from_config(self.model, scene.contact) if contact else None
@@ -96,7 +96,7 @@ def legacy_solver_class():
     """SolverExplicit with the element force pass of before (F, ``yeoh_dev_pk1``, ``pow``;
     element deviatoric strain)."""
     from warpfinger.kernels import fem
-    from warpfinger.solver_explicit import _VOLUMETRIC, SolverExplicit
+    from warpfinger.solvers.explicit import _VOLUMETRIC, SolverExplicit
 
     class Legacy(SolverExplicit):
         def _force_launches(self, state, control, elastic, record):
@@ -117,18 +117,18 @@ def legacy_solver_class():
 
 
 class NumpyStep:
-    """warpfinger.reference_numpy.step (float64, vectorised over all tets)."""
+    """warpfinger.fem.reference_numpy.step (float64, vectorised over all tets)."""
 
     def __init__(self, scene, mesh):
-        from warpfinger import reference_numpy as rn
-        from warpfinger.model import build_model
+        from warpfinger.fem import reference_numpy as rn
+        from warpfinger.fem.model import build_model
 
         model = build_model(scene, mesh)
         self.rn, self.ref = rn, rn.ReferenceModel.from_model(model)
         self.x = model.rest_positions_np.copy()
         self.v = np.zeros_like(self.x)
         self.target = model.rest_positions_np
-        from warpfinger.solver_explicit import SolverExplicit
+        from warpfinger.solvers.explicit import SolverExplicit
         self.dt = SolverExplicit(model, scene.solver).stable_dt(model.state())
         self.run(1)
 
@@ -162,8 +162,8 @@ class NewtonSemiImplicit:
         self.solver = newton.solvers.SolverSemiImplicit(self.model, enable_tri_contact=False)
         self.s0, self.s1 = self.model.state(), self.model.state()
         self.control = self.model.control()
-        from warpfinger.model import build_model
-        from warpfinger.solver_explicit import SolverExplicit
+        from warpfinger.fem.model import build_model
+        from warpfinger.solvers.explicit import SolverExplicit
         m = build_model(scene, mesh)
         self.dt = SolverExplicit(m, scene.solver).stable_dt(m.state())
         self.run(5)
@@ -177,11 +177,11 @@ class NewtonSemiImplicit:
 
 
 class XPBD:
-    """warpfinger.solver_xpbd.SolverXPBD.step (one substep) with pressure, clamp, gravity."""
+    """warpfinger.solvers.xpbd.SolverXPBD.step (one substep) with pressure, clamp, gravity."""
 
     def __init__(self, scene, mesh):
-        from warpfinger.model import build_model
-        from warpfinger.solver_xpbd import SolverXPBD
+        from warpfinger.fem.model import build_model
+        from warpfinger.solvers.xpbd import SolverXPBD
 
         self.model = build_model(scene, mesh)
         self.solver = SolverXPBD(self.model, scene.solver)
@@ -209,7 +209,7 @@ def contenders(scene, mesh, quick: bool) -> dict:
     except ImportError:
         pass
     try:
-        from warpfinger.solver_xpbd import SolverXPBD  # noqa: F401
+        from warpfinger.solvers.xpbd import SolverXPBD  # noqa: F401
         out["xpbd substep"] = lambda: XPBD(scene, mesh)
     except ImportError:
         pass
@@ -223,7 +223,7 @@ def contenders(scene, mesh, quick: bool) -> dict:
 
 def throughput(repeats: int, quick: bool) -> list[dict]:
     """Median tet-steps/s of every contender per mesh, interleaved run by run."""
-    from warpfinger.mesher import build_mesh
+    from warpfinger.geometry.mesher import build_mesh
     from warpfinger.scene import load_scene
 
     rows = []
@@ -258,9 +258,9 @@ def throughput(repeats: int, quick: bool) -> list[dict]:
 
 
 def batching(repeats: int, sizes=(1, 2, 4, 8, 16)) -> list[dict]:
-    """Tet-steps/s of one batched model of B coarse fingers (warpfinger.batch)."""
-    from warpfinger.batch import build_batch
-    from warpfinger.mesher import build_mesh
+    """Tet-steps/s of one batched model of B coarse fingers (warpfinger.fem.batch)."""
+    from warpfinger.fem.batch import build_batch
+    from warpfinger.geometry.mesher import build_mesh
     from warpfinger.scene import load_scene
 
     scene = load_scene("pneunet", ["mesh.max_size_mm=6", "mesh.min_layers=1"])
@@ -293,10 +293,10 @@ def batching(repeats: int, sizes=(1, 2, 4, 8, 16)) -> list[dict]:
 def _study_child(duration: float, queue) -> None:
     """The paper study (3 levels + random) for ``duration`` [s] of each schedule: the settle
     once, then the cases with ``jobs`` = 1 and 2 (``simulate``'s own loop), files written."""
-    from warpfinger.cases import plan_cases
-    from warpfinger.mesher import build_mesh
+    from warpfinger.run.cases import plan_cases
+    from warpfinger.geometry.mesher import build_mesh
     from warpfinger.scene import load_scene
-    from warpfinger.simulate import CaseRunner, _case_results, write_case
+    from warpfinger.run.simulate import CaseRunner, _case_results, write_case
 
     wp.config.quiet = True
     scene = load_scene("pneunet", [])
@@ -367,7 +367,7 @@ def markdown(info, rows, batch, studies, args) -> str:
         "term, the element's deviatoric strain: one fused pass from per-tet rest "
         "constants); warp, edge strain: the same with the opt-in edge-smoothed deviatoric "
         "strain (three passes); warp, before: the element strain with the force pass of "
-        "before the fused one (F formed, `pow`); numpy: `warpfinger.reference_numpy.step`, float64; newton: "
+        "before the fused one (F formed, `pow`); numpy: `warpfinger.fem.reference_numpy.step`, float64; newton: "
         "`SolverSemiImplicit` (neo-Hookean, same mu and lambda, no pressure, contact off; its "
         "surface triangles, with zero stiffness, are still evaluated); xpbd: one "
         "`SolverXPBD` substep.",
@@ -387,7 +387,7 @@ def markdown(info, rows, batch, studies, args) -> str:
         dts = [f"{r['label']}: xpbd {r['dt']['xpbd substep'] * 1e6:.3g} us, explicit "
                f"{r['dt']['warp'] * 1e6:.3g} us" for r in rows]
         lines += ["", "Step sizes at rest (XPBD takes longer substeps): " + "; ".join(dts) + "."]
-    lines += ["", "### Batching (`warpfinger.batch`): B coarse fingers in one model",
+    lines += ["", "### Batching (`warpfinger.fem.batch`): B coarse fingers in one model",
               "", "| B | tets | M tet-steps/s | per finger [steps/s] |", "|---|---|---|---|"]
     for b in batch:
         lines.append(f"| {b['batch']} | {b['tets']:,} | {b['rate'] / 1e6:.3g} | "

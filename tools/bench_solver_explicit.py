@@ -17,10 +17,10 @@ import time
 
 import warp as wp
 
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SolverExplicit
+from warpfinger.solvers.explicit import SolverExplicit
 
 
 def warmed_up(overrides, device: str, max_size_mm: float | None, pressure: float):

@@ -24,14 +24,14 @@ import warp as wp
 
 import validation_md
 
-from warpfinger.contact import ContactPenalty
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.probes import make_probes
+from warpfinger.fem.contact import ContactPenalty
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.simulate import RELAX_TOL
-from warpfinger.solver_explicit import SolverExplicit
-from warpfinger.solver_static import SolverStatic
+from warpfinger.run.simulate import RELAX_TOL
+from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.solvers.static import SolverStatic
 
 SECTION = "Static solves: Newton against dynamic relaxation (tools/bench_static.py)"
 

@@ -27,10 +27,10 @@ import warp as wp
 
 import validation_md
 
-from warpfinger.contact import ContactPenalty
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.runs import load_run, load_summary
+from warpfinger.fem.contact import ContactPenalty
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.run.runs import load_run, load_summary
 from warpfinger.scene import scene_from_dict
 
 SECTION = "The paper study at the default mesh (warpfinger reproduce)"
@@ -169,7 +169,7 @@ def jobs_text(command: str) -> str:
 
 
 def solver_safety(scene) -> str:
-    from warpfinger.solver_explicit import DEFAULT_CFL
+    from warpfinger.solvers.explicit import DEFAULT_CFL
 
     s = scene.solver.cfl_safety
     return f"{s:g}" if s is not None else f"{DEFAULT_CFL[scene.solver.volumetric]:g}, the default"

@@ -17,9 +17,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def phases(run_dir: Path, out: Path) -> dict[str, float]:
     """Wall time [s] of each phase of one in-process sweep."""
-    from warpfinger.runs import load_run
-    from warpfinger.sweep import data_from_run, run_sweep
-    from warpfinger.sweep_report import write_report
+    from warpfinger.run.runs import load_run
+    from warpfinger.study.sweep import data_from_run, run_sweep
+    from warpfinger.study.sweep_report import write_report
 
     t = {}
     t0 = time.perf_counter()

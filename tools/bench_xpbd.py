@@ -24,14 +24,14 @@ import warp as wp
 
 import validation_md
 
-from warpfinger.cases import plan_cases
-from warpfinger.contact import ContactPenalty
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.probes import make_probes
+from warpfinger.run.cases import plan_cases
+from warpfinger.fem.contact import ContactPenalty
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SolverExplicit
-from warpfinger.solver_xpbd import SolverXPBD
+from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.solvers.xpbd import SolverXPBD
 
 ROOT = Path(__file__).resolve().parents[1]
 SECTION = "XPBD solver against the explicit solver (tools/bench_xpbd.py)"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from types import SimpleNamespace
 
-from warpfinger.solver_static import NewtonFailure, SolverStatic
+from warpfinger.solvers.static import NewtonFailure, SolverStatic
 
 
 class NewtonAsRelax:

@@ -36,7 +36,7 @@ def render(case, out: Path, *, frame: int | None = None, elev: float = 18.0,
     """Draw frame ``frame`` (default: peak pressure) of ``case`` and save it to ``out``.
 
     Args:
-        case: A :class:`warpfinger.runs.Case`.
+        case: A :class:`warpfinger.run.runs.Case`.
         out: The PNG to write (atomically).
         frame: Frame index; ``None`` for the frame of peak pressure.
         elev: Camera elevation [deg].
@@ -53,8 +53,8 @@ def render(case, out: Path, *, frame: int | None = None, elev: float = 18.0,
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
     from warpfinger.errors import WarpfingerError
-    from warpfinger.export_frames import publish_file
-    from warpfinger.mesh import atomic_path
+    from warpfinger.export.frames import publish_file
+    from warpfinger.geometry.mesh import atomic_path
 
     n = len(case.time)
     frame = peak_frame(case) if frame is None else frame
@@ -110,7 +110,7 @@ def render(case, out: Path, *, frame: int | None = None, elev: float = 18.0,
 
 def main(argv=None) -> int:
     from warpfinger.errors import WarpfingerError
-    from warpfinger.runs import load_case
+    from warpfinger.run.runs import load_case
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)

@@ -22,13 +22,13 @@ import time
 
 import numpy as np
 
-from warpfinger.contact import ContactPenalty
-from warpfinger.gaps import gap_pairs
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.probes import make_probes
+from warpfinger.fem.contact import ContactPenalty
+from warpfinger.geometry.gaps import gap_pairs
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SimulationError, SolverExplicit
+from warpfinger.solvers.explicit import SimulationError, SolverExplicit
 from newton_relax import NewtonAsRelax
 from validation_md import write_section
 
@@ -183,8 +183,8 @@ def case_19kpa(h_mm: float, layers: int, out_dir: Path | None = None) -> tuple[d
     (first frame) and at the end of the hold (19 kPa, walls in contact). With ``out_dir``
     the case file is written there too (``p19kPa.npz``, docs/run-format.md).
     """
-    from warpfinger.cases import plan_cases
-    from warpfinger.simulate import CaseRunner, case_summary, write_case
+    from warpfinger.run.cases import plan_cases
+    from warpfinger.run.simulate import CaseRunner, case_summary, write_case
 
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}"])
     start = time.perf_counter()

@@ -42,12 +42,12 @@ import warp as wp
 import validation_md
 from bench_study import deepest_pass_through, min_volume_ratio
 
-from warpfinger.contact import ContactPenalty
-from warpfinger.gaps import gap_pairs
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.reproduce import tip_angles, tip_motion
-from warpfinger.runs import load_case, load_summary
+from warpfinger.fem.contact import ContactPenalty
+from warpfinger.geometry.gaps import gap_pairs
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.study.reproduce import tip_angles, tip_motion
+from warpfinger.run.runs import load_case, load_summary
 from warpfinger.scene import scene_from_dict
 
 SECTION = "Contact: the default finger at the end of a pressure hold"

@@ -37,7 +37,7 @@ def run(out: Path, jobs: int, quick: bool) -> tuple[dict, float]:
 
 def sim_seconds(out: Path) -> float:
     """Summed wall time of the cases in ``out/run/summary.json`` [s]."""
-    from warpfinger.runs import load_summary
+    from warpfinger.run.runs import load_summary
 
     return sum(c.get("wall_s") or 0.0 for c in load_summary(out / "run").get("cases", {}).values())
 

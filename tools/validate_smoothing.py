@@ -19,11 +19,11 @@ import time
 
 import numpy as np
 
-from warpfinger.contact import ContactPenalty
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
+from warpfinger.fem.contact import ContactPenalty
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SolverExplicit
+from warpfinger.solvers.explicit import SolverExplicit
 from validation_md import write_section
 
 

@@ -21,12 +21,12 @@ import time
 
 import numpy as np
 
-from warpfinger.gaps import gap_pairs
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.probes import make_probes
+from warpfinger.geometry.gaps import gap_pairs
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SolverExplicit
+from warpfinger.solvers.explicit import SolverExplicit
 from newton_relax import NewtonAsRelax
 from validation_md import write_section
 

@@ -35,11 +35,11 @@ import warp as wp
 
 import validation_md
 
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.runs import load_run
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.run.runs import load_run
 from warpfinger.scene import scene_from_dict
-from warpfinger.solver_explicit import SolverExplicit
+from warpfinger.solvers.explicit import SolverExplicit
 
 SECTION = "Explicit solver: which elements set the step"
 

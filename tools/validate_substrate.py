@@ -1,4 +1,4 @@
-"""Validation of the bend-sensor substrate (warpfinger.substrate), written to VALIDATION.md.
+"""Validation of the bend-sensor substrate (warpfinger.fem.substrate), written to VALIDATION.md.
 
 Measures the time-step cost of the films' axial stiffness on the default mesh for several
 ``stiffness_scale`` values, and, on a coarse finger under pressure (quasi-static), how the
@@ -15,13 +15,13 @@ import platform
 import sys
 import time
 
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.probes import make_probes
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.sensors import axial_strain, paper_points_x
-from warpfinger.solver_explicit import SolverExplicit
-from warpfinger.substrate import SubstrateStrip
+from warpfinger.sensing.sensors import axial_strain, paper_points_x
+from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.fem.substrate import SubstrateStrip
 from validation_md import write_section
 
 
@@ -87,7 +87,7 @@ def effect(h_mm: float, layers: int, scales, pressure_kpa: float, tol: float) ->
 
 def report(dt_rows, effect_rows, args, command, machine) -> str:
     lines = [f"Command: `{command}` ({machine}). Films of the paper's bend sensors "
-             "(warpfinger.substrate: axial bars on the bottom-face nodes under each film, "
+             "(warpfinger.fem.substrate: axial bars on the bottom-face nodes under each film, "
              "stiffness E t w, bending neglected) at the paper's points 2-5, "
              "`sensors.length_mm` long; E t w / (silicone E_s h_b w, E_s = 3 mu0) is the "
              "film's axial stiffness relative to the 3 mm silicone bottom layer under it.", "",

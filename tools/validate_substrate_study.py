@@ -71,7 +71,7 @@ def motion_rows(base: dict, variant: dict) -> list[str]:
 def film_keys(run: Path) -> str:
     """The films of the variant's scene (its ``[substrate]``, defaults filled in), from one of
     its case files."""
-    from warpfinger.runs import load_case
+    from warpfinger.run.runs import load_case
     from warpfinger.scene import scene_from_dict
 
     case = next(iter(sorted(run.glob("*.npz"))), None)
@@ -102,7 +102,7 @@ def main(argv=None) -> int:
     if not variant:
         sys.exit(f"validate_substrate_study: {path}: the run has no substrate variant "
                  "(reproduce without --substrate)")
-    from warpfinger.runs import load_summary
+    from warpfinger.run.runs import load_summary
 
     def wall(folder: Path) -> float:
         cases = load_summary(folder / "run").get("cases", {}).values()

@@ -39,12 +39,12 @@ import warp as wp
 
 import validation_md
 
-from warpfinger.contact import ContactPenalty
+from warpfinger.fem.contact import ContactPenalty
 from warpfinger.scene import apply_override, scene_from_dict
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.runs import load_case, load_run
-from warpfinger.solver_explicit import SolverExplicit
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.run.runs import load_case, load_run
+from warpfinger.solvers.explicit import SolverExplicit
 
 SECTION = "Explicit solver: time step against the stability limit"
 
@@ -155,7 +155,7 @@ def main(argv=None) -> int:
 
 def compare(run_a, run_b) -> list[dict]:
     """Steps, cfl_safety and the largest tip difference of the cases two runs share."""
-    from warpfinger.runs import load_summary
+    from warpfinger.run.runs import load_summary
 
     out = []
     sa, sb = load_summary(run_a)["cases"], load_summary(run_b)["cases"]

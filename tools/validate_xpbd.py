@@ -21,12 +21,12 @@ import time
 
 import numpy as np
 
-from warpfinger.mesher import build_mesh
-from warpfinger.model import build_model
-from warpfinger.probes import make_probes
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.fem.model import build_model
+from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solver_explicit import SimulationError, SolverExplicit
-from warpfinger.solver_xpbd import SolverXPBD
+from warpfinger.solvers.explicit import SimulationError, SolverExplicit
+from warpfinger.solvers.xpbd import SolverXPBD
 from bench_xpbd import _Config, level_finger, run
 from validation_md import write_section
 
@@ -46,7 +46,7 @@ def finger(h_mm: float, layers: int, contact: bool):
 
 
 def contact_of(scene, model):
-    from warpfinger.contact import ContactPenalty
+    from warpfinger.fem.contact import ContactPenalty
 
     return ContactPenalty.from_config(model, scene.contact)
 
@@ -118,7 +118,7 @@ def hold_study(args, cmd: str) -> str:
     walls balloon (between 13 and 16 kPa on the coarse mesh, VALIDATION.md), which a
     relaxation continued from the previous level has to creep past.
     """
-    from warpfinger.cases import plan_cases
+    from warpfinger.run.cases import plan_cases
 
     scene, mesh, model, probes = level_finger(args.finger_mm, args.layers, args.hold_ramp_s,
                                               args.hold_s, args.contact == "on")

@@ -189,7 +189,7 @@ class PneuNetGeometry:
         return self.bottom + self.chamber_height
 
     def check(self, s="geometry"):
-        from warpfinger.geometry import chamber_count
+        from warpfinger.geometry.boxes import chamber_count
 
         if self.chamber_length > self.chambered_length:
             _fail(s, "chamber_length_mm", _mm(self.chamber_length),
@@ -433,13 +433,13 @@ class SolverConfig:
     deviatoric: str = _key("deviatoric", str, rule=choice("auto", "edge", "element"),
                            default="auto")
     """Strain of the deviatoric (shape-changing) energy: ``edge``, smoothed over edge
-    domains (``warpfinger.smoothing``; accurate in bending with few elements through a
-    wall, but see ``warpfinger.smoothing`` on large strain), or ``element``, each tet's
+    domains (``warpfinger.fem.smoothing``; accurate in bending with few elements through a
+    wall, but see ``warpfinger.fem.smoothing`` on large strain), or ``element``, each tet's
     own F. ``auto``: element (XPBD has only that: its constraints are per element)."""
     cfl_safety: float | None = _key("cfl_safety", rule=FRACTION, default=None)
     """Explicit solver: fraction of the estimated stable time step that is used; absent,
     0.75 with ``volumetric = "nodal"`` and 0.5 with ``"element"``, by the measured margins
-    of the estimate (``warpfinger.solver_explicit``, VALIDATION.md)."""
+    of the estimate (``warpfinger.solvers.explicit``, VALIDATION.md)."""
     damping: float = _key("damping_per_s", rule=NONNEG, default=0.0)
     """Mass-proportional damping rate alpha [1/s] (force -alpha m v)."""
     quasi_static: bool = _key("quasi_static", bool, default=False)
@@ -472,7 +472,7 @@ class SolverConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class ContactConfig:
-    """Self-contact of the boundary surface (``warpfinger.contact.ContactPenalty``).
+    """Self-contact of the boundary surface (``warpfinger.fem.contact.ContactPenalty``).
 
     A boundary vertex closer than ``thickness`` to a boundary triangle it does not touch at
     rest is pushed away with the contact pressure kappa (thickness - d) [Pa], kappa the area
@@ -501,7 +501,7 @@ class ContactConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class SubstrateConfig:
-    """Bend-sensor films on the bottom face (``warpfinger.substrate.SubstrateStrip``).
+    """Bend-sensor films on the bottom face (``warpfinger.fem.substrate.SubstrateStrip``).
 
     Each film is ``sensors.length_mm`` long, centred on the bottom centre line at a site,
     and acts through its axial stiffness E t w (an inextensible layer). Absent section:

@@ -1,0 +1,1 @@
+"""Viewer files of a run: USD, rerun and ParaView."""

@@ -1,0 +1,1 @@
+"""The finger's shape and its meshes: box-built solids, the conforming mesher, imports."""

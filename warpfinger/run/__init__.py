@@ -1,0 +1,1 @@
+"""Running a scene's cases: schedules, the stepping loop, the run format on disk."""

@@ -1,0 +1,605 @@
+"""Running cases: settle under gravity, follow a load schedule, record frames, write files.
+
+Each case starts from the rest shape, relaxes to static equilibrium under gravity at
+zero load (the settled state, from which all displacements are measured), and then
+follows its schedule: transient (symplectic Euler at a stable step, several steps per
+output frame) or quasi-static (relaxed to equilibrium at every frame). Every frame is
+checked for blow-up before it is recorded, so a failed case keeps its good frames in
+``<case>.partial.npz`` and nothing non-finite reaches disk.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+import json
+import math
+import os
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+from warpfinger.run.cases import CaseSpec
+from warpfinger.errors import WarpfingerError
+from warpfinger.geometry.mesh import atomic_path, cavity_volumes
+from warpfinger.sensing.probes import make_probes, tip_face_weights
+from warpfinger.run.progress import Progress
+
+RELAX_TOL = 1e-4
+"""Equilibrium tolerance of the settle and quasi-static solves: largest free-node residual
+force over the largest nodal load (gravity, pressure or tip force)."""
+
+
+@dataclass
+class Equilibrium:
+    """Outcome of a settle or quasi-static solve, whichever method ran it."""
+
+    method: str
+    """``newton`` or ``relax``."""
+    steps: int
+    """Newton iterations, or relaxation steps."""
+    residual: float
+    """Largest free-node residual force over the reference force [-]."""
+    motion: float
+    """Relaxation only: the last window's motion bound [-] (0 for Newton)."""
+    converged: bool
+
+
+def _equilibrium_method(scene, substrate) -> str:
+    method = scene.solver.equilibrium
+    if method == "auto":
+        return "newton" if scene.solver.kind == "explicit" and substrate is None else "relax"
+    if method == "newton" and (scene.solver.kind != "explicit" or substrate is not None):
+        what = "the xpbd solver" if scene.solver.kind != "explicit" else "[substrate] strips"
+        raise WarpfingerError(f"solver.equilibrium = \"newton\" is not available with {what} "
+                              "(no tangent); use \"relax\" or \"auto\"")
+    return method
+
+
+@dataclass
+class Recording:
+    """Frames of one case, appended one by one (lists until :meth:`arrays`)."""
+
+    time: list = field(default_factory=list)
+    load: list = field(default_factory=list)
+    positions: list = field(default_factory=list)
+    reaction: list = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.time)
+
+
+class CaseRunner:
+    """Simulates the cases of one scene on one model; the mesh and model are built once."""
+
+    def __init__(self, scene, mesh, *, device: str = "cpu", quasi_static: bool | None = None,
+                 duration: float | None = None, stream=sys.stderr):
+        from warpfinger.fem.contact import ContactPenalty
+        from warpfinger.fem.model import build_model
+        from warpfinger.solvers.explicit import SolverExplicit
+        from warpfinger.fem.substrate import SubstrateStrip
+
+        if quasi_static is not None and quasi_static != scene.solver.quasi_static:
+            # The case files' scene must say how they were made.
+            from warpfinger.scene import apply_override, scene_from_dict
+
+            data = copy.deepcopy(scene.data)
+            apply_override(data, f"solver.quasi_static={str(bool(quasi_static)).lower()}")
+            scene = scene_from_dict(data, name=scene.name, path=scene.path)
+        self.scene, self.mesh = scene, mesh
+        self.quasi_static = scene.solver.quasi_static
+        self.duration, self.stream = duration, stream
+        self.probes = make_probes(scene, mesh)
+        self.model = build_model(scene, mesh, device=device)
+        if scene.tip_load is not None:
+            nodes, weights = tip_face_weights(mesh)
+            self.model.set_point_load(nodes, weights)
+        self.contact = ContactPenalty.from_config(self.model, scene.contact)
+        self.substrate = SubstrateStrip.from_scene(self.model, scene)
+        if self.substrate is not None and scene.solver.kind != "explicit":
+            raise WarpfingerError(f"[substrate] enabled = true: the {scene.solver.kind} solver "
+                                  "has no substrate; use solver.kind = 'explicit'")
+        if scene.solver.kind == "xpbd":
+            from warpfinger.solvers.xpbd import SolverXPBD
+
+            self.solver = SolverXPBD(self.model, scene.solver, contact=self.contact)
+        else:
+            self.solver = SolverExplicit(self.model, scene.solver, contact=self.contact,
+                                         substrate=self.substrate)
+        self.equilibrium = _equilibrium_method(scene, self.substrate)
+        self.static = None
+        if self.equilibrium == "newton":
+            from warpfinger.solvers.static import SolverStatic
+
+            self.static = SolverStatic(self.model, scene.solver, contact=self.contact)
+        self.node_mass = self.model.node_mass.numpy().astype(np.float64)
+        self.gravity = np.asarray(scene.gravity.acceleration, dtype=np.float64)
+        self.surface_ids, self.surface_faces = _surface_subset(mesh)
+        self._dm_inv = self.model.tet_dm_inv.numpy().astype(np.float64)
+        self._settled, self._settle_result = None, None
+
+    # --- loads --------------------------------------------------------------------------
+
+    def _apply(self, control, spec: CaseSpec | None, t: float) -> float:
+        value = 0.0 if spec is None else float(spec.schedule.value(t))
+        if spec is not None and spec.load == "tip_load":
+            d = np.asarray(self.scene.tip_load.direction, dtype=np.float64)
+            self._write(control.point_force, control.set_point_force,
+                        (value * d / np.linalg.norm(d)).reshape(1, 3))
+        elif self.model.cavity_count:
+            self._write(control.pressure, control.set_pressure, value)
+        return value
+
+    def _write(self, array, setter, value) -> None:
+        """``setter(value)``; on the CPU through a cached view of ``array``'s memory: the
+        same float32 rounding (NumPy's cast), without a temporary array per step (measured
+        0.25 us against 140 us, once per step)."""
+        if not array.device.is_cpu:
+            setter(value)
+            return
+        views = self.__dict__.setdefault("_host_views", {})
+        entry = views.get(id(array))
+        if entry is None or entry[0] is not array:
+            if len(views) > 8:
+                views.clear()
+            entry = views[id(array)] = (array, array.numpy())
+        entry[1][...] = value
+
+    # --- settling ------------------------------------------------------------------------
+
+    def settle(self):
+        """Relax to equilibrium under gravity at zero load, once for all cases of a run.
+
+        Every case starts from this state (zero velocity), so the settled state and the
+        displacements measured from it are the same in every case of a run.
+
+        Raises:
+            WarpfingerError: if the relaxation does not converge within its step budget.
+        """
+        if self._settled is None:
+            state, control = self.model.state(), self.model.control()
+            self._apply(control, None, 0.0)
+            result = self.equilibrate(state, control)
+            self.solver.check(state, 0, 0.0)
+            if not result.converged:
+                raise WarpfingerError(
+                    f"settling under gravity did not converge in {result.steps} steps "
+                    f"(residual {result.residual:.3g}, motion {result.motion:.3g}); hint: try a "
+                    "coarser mesh")
+            self._settled, self._settle_result = state, result
+        return self._settle_result
+
+    def equilibrate(self, state, control, previous=None) -> Equilibrium:
+        """Static equilibrium under ``control`` in place on ``state``, by the scene's
+        ``solver.equilibrium`` method (see :class:`warpfinger.scene.SolverConfig`);
+        ``previous``: the loads ``state`` is in equilibrium under (Newton follows the load
+        path from them)."""
+        if self.static is None:
+            r = self.solver.relax(state, control, tol=RELAX_TOL)
+            return Equilibrium("relax", int(r.steps), float(r.residual), float(r.motion),
+                               bool(r.converged))
+        from warpfinger.solvers.static import NewtonFailure
+
+        try:
+            r = self.static.solve(state, control, tol=RELAX_TOL, previous=previous)
+        except NewtonFailure:
+            # Past a limit point of the load path (a chamber snapping through) there is no
+            # nearby equilibrium to continue to; damped dynamics finds the one beyond,
+            # starting from the last equilibrium Newton reached.
+            r = self.solver.relax(state, control, tol=RELAX_TOL)
+            return Equilibrium("newton+relax", int(r.steps), float(r.residual),
+                               float(r.motion), bool(r.converged))
+        return Equilibrium("newton", int(r.iterations), float(r.residual), 0.0,
+                           bool(r.converged))
+
+    # --- one case -----------------------------------------------------------------------
+
+    def run(self, spec: CaseSpec) -> dict:
+        """Simulate one case; return its arrays (docs/run-format.md) and statistics."""
+        solver, model = self.solver, self.model
+        a, b = model.state(), model.state()
+        control, previous = model.control(), model.control()
+        started = time.perf_counter()
+        settle = self.settle()
+        a.assign(self._settled)
+        # Rounded as the frames are stored (float32), so that frame 0 is the settled state.
+        settled = a.positions().astype(np.float32).astype(np.float64)
+        rate = self.scene.output.frame_rate
+        duration = spec.schedule.duration_s if self.duration is None else self.duration
+        frame_count = int(math.floor(duration * rate + 1e-9)) + 1
+        rec = Recording()
+        stats = {"steps": 0, "equilibrium": settle.method, "settle_steps": int(settle.steps),
+                 "settle_residual": float(settle.residual),
+                 "settle_motion": float(settle.motion), "dt_min_s": math.inf,
+                 "dt_max_s": 0.0, "relax_steps": 0}
+        self._record(rec, a, control, 0.0, self._apply(control, spec, 0.0))
+        bar = Progress(spec.name, duration, "s", stream=self.stream)
+        step, t = 0, 0.0
+        failure = None
+        try:
+            for frame in range(1, frame_count):
+                t_frame = frame / rate
+                if self.quasi_static:
+                    for name in ("pressure", "point_force", "target"):
+                        getattr(previous, name).assign(getattr(control, name))
+                    value = self._apply(control, spec, t_frame)
+                    result = self.equilibrate(a, control, previous)
+                    stats["relax_steps"] += int(result.steps)
+                    if result.method == "newton+relax":
+                        stats["frames_relaxed_past_limit"] = (
+                            stats.get("frames_relaxed_past_limit", 0) + 1)
+                    if not result.converged:
+                        raise WarpfingerError(
+                            f"frame {frame} (t = {t_frame:g} s, load {value:g}): the "
+                            f"quasi-static solve did not converge in {result.steps} steps "
+                            f"(residual {result.residual:.3g}); hint: run it transient")
+                    t = t_frame
+                    solver.check(a, step, t)
+                else:
+                    if hasattr(solver, "frame_substeps"):  # XPBD: the documented choice
+                        n_sub = solver.frame_substeps(a, t_frame - t)
+                    else:
+                        n_sub = max(1, math.ceil((t_frame - t) / solver.stable_dt(a)))
+                    dt = (t_frame - t) / n_sub
+                    stats["dt_min_s"] = min(stats["dt_min_s"], dt)
+                    stats["dt_max_s"] = max(stats["dt_max_s"], dt)
+                    for _ in range(n_sub):
+                        self._apply(control, spec, t + 0.5 * dt)
+                        solver.step(a, b, control, dt)
+                        a, b = b, a
+                        step += 1
+                        t += dt
+                    t = t_frame
+                    value = self._apply(control, spec, t)
+                    solver.check(a, step, t)
+                self._record(rec, a, control, t, value)
+                bar.update(t, f"load {value:.4g}")
+        except WarpfingerError as exc:
+            failure = exc
+        stats["steps"] = step
+        stats["contact"] = self._contact_stats(a)
+        stats["wall_s"] = bar.close("" if failure is None else "(failed)")
+        stats["wall_s"] = time.perf_counter() - started
+        arrays = self._arrays(spec, rec, settled)
+        arrays["complete"] = np.bool_(failure is None)
+        return {"arrays": arrays, "stats": stats, "failure": failure}
+
+    def _contact_stats(self, state) -> dict | str:
+        """What the contact did in a case, for ``summary.json``."""
+        c = self.contact
+        if c is None:
+            return "off"
+        return {"model": "penalty, vertex-triangle, frictionless",
+                "thickness_mm": c.thickness * 1e3,
+                "area_stiffness_pa_per_m": c.area_stiffness,
+                "verlet_list_builds": c.list_builds,
+                "final_pass_through_mm": c.penetration(state) * 1e3}
+
+    def _record(self, rec: Recording, state, control, t: float, value: float) -> None:
+        positions = state.positions()
+        forces = self.solver.compute_forces(state, control).numpy().astype(np.float64)
+        fixed = self.mesh.fixed_nodes
+        # Clamp reaction: what holds the fixed nodes in place against every other force.
+        reaction = -(forces[fixed].sum(axis=0)
+                     + self.node_mass[fixed].sum() * self.gravity)
+        rec.time.append(t)
+        rec.load.append(value)
+        rec.positions.append(positions.astype(np.float32))
+        rec.reaction.append(reaction)
+
+    def _arrays(self, spec: CaseSpec, rec: Recording, settled: np.ndarray) -> dict:
+        mesh, probes = self.mesh, self.probes
+        pos = np.stack(rec.positions) if rec.positions else np.zeros((0, mesh.node_count, 3),
+                                                                        np.float32)
+        pos64 = pos.astype(np.float64)
+        reads = [probes.read(p) for p in pos64]
+        tip0, paper0, line0 = probes.read(settled)
+        load = np.asarray(rec.load, dtype=np.float64)
+        cavity_count = mesh.cavity_count
+        pressure = (np.repeat(load[:, None], cavity_count, axis=1) if spec.load == "pressure"
+                    else np.zeros((len(load), cavity_count)))
+        vols = np.array([cavity_volumes(p, mesh.pressure_faces, mesh.pressure_face_cavity,
+                                        cavity_count) for p in pos64]).reshape(len(load),
+                                                                              cavity_count)
+        direction = (np.asarray(self.scene.tip_load.direction) / np.linalg.norm(
+            self.scene.tip_load.direction) if spec.load == "tip_load" else np.zeros(3))
+        surface_cavity = _surface_face_cavity(mesh)
+        return {
+            "case": np.str_(spec.name), "kind": np.str_(spec.kind),
+            "level_pa": np.float64(spec.level if spec.load == "pressure" else math.nan),
+            "seed": np.int64(spec.seed),
+            "time_s": np.asarray(rec.time, dtype=np.float64),
+            "pressure_pa": pressure,
+            "tip_force_n": load[:, None] * direction[None, :],
+            "tip_m": np.array([r[0] for r in reads]).reshape(-1, 3),
+            "settled_tip_m": tip0,
+            "paper_points_m": np.array([r[1] for r in reads]).reshape(-1, 6, 3),
+            "bottom_line_s_m": probes.line_s,
+            "bottom_line_m": np.array([r[2] for r in reads]).reshape(-1, len(probes.line_s), 3),
+            "settled_bottom_line_m": line0,
+            "surface_faces": self.surface_faces,
+            "surface_face_cavity": surface_cavity,
+            "surface_node_ids": self.surface_ids,
+            "surface_rest_m": mesh.points[self.surface_ids],
+            "surface_points_m": pos[:, self.surface_ids],
+            "node_points_m": pos,
+            "rest_points_m": mesh.points,
+            "tets": mesh.tets,
+            "cavity_volume_m3": vols,
+            "clamp_reaction_n": np.asarray(rec.reaction, dtype=np.float64).reshape(-1, 3),
+            "peak_stretch": np.array([self._peak_stretch(p) for p in pos64]),
+            "scene_toml": np.str_(self.scene.to_toml()),
+        }
+
+    def _peak_stretch(self, positions: np.ndarray) -> float:
+        """Largest principal stretch over all elements, sqrt(max eig(F^T F))."""
+        x = positions[self.mesh.tets]
+        ds = (x[:, 1:] - x[:, :1]).transpose(0, 2, 1)
+        F = ds @ self._dm_inv
+        return float(np.sqrt(np.linalg.eigvalsh(np.swapaxes(F, 1, 2) @ F).max()))
+
+
+def _surface_subset(mesh) -> tuple[np.ndarray, np.ndarray]:
+    ids, faces = np.unique(mesh.surface_faces, return_inverse=True)
+    return ids.astype(np.int32), faces.reshape(-1, 3).astype(np.int32)
+
+
+def _surface_face_cavity(mesh) -> np.ndarray:
+    """Cavity id of each boundary face, -1 on the outer surface."""
+    out = np.full(len(mesh.surface_faces), -1, dtype=np.int32)
+    if len(mesh.pressure_faces):
+        key = {tuple(sorted(f)): c for f, c in zip(mesh.pressure_faces.tolist(),
+                                                    mesh.pressure_face_cavity.tolist())}
+        for i, f in enumerate(mesh.surface_faces.tolist()):
+            out[i] = key.get(tuple(sorted(f)), -1)
+    return out
+
+
+def write_case(out_dir: Path, arrays: dict, partial: bool = False) -> Path:
+    """Write a case's arrays to ``<case>.npz`` (``.partial.npz`` if it failed), atomically."""
+    name = str(arrays["case"]) + (".partial.npz" if partial else ".npz")
+    path = Path(out_dir) / name
+    for key, value in arrays.items():
+        if isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.all(
+                np.isfinite(value)) and key != "level_pa":
+            raise WarpfingerError(f"refusing to write {path}: {key} holds non-finite values")
+    tmp = atomic_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def write_json(path: Path, data: dict) -> None:
+    tmp = atomic_path(path)
+    try:
+        tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(type(value).__name__)
+
+
+def _earlier_cases(out_dir: Path, mesh) -> dict:
+    """Cases already in ``out_dir/summary.json`` from a run on the same mesh (a second
+    ``simulate`` into one directory adds its cases to the first's)."""
+    from warpfinger.run.runs import load_summary
+
+    old = load_summary(out_dir)
+    if old.get("node_count") != mesh.node_count or old.get("tet_count") != mesh.tet_count:
+        return {}
+    return {name: dict(entry, command=old.get("command", ""))
+            for name, entry in old.get("cases", {}).items()}
+
+
+def _export_case(exporters, path: Path) -> None:
+    from warpfinger.export.frames import case_frames, case_info
+    from warpfinger.run.runs import load_case
+
+    case = load_case(path)
+    exporters.begin(case_info(case))
+    for frame in case_frames(case, volume=exporters.needs_volume):
+        exporters.add_frame(frame)
+    exporters.end()
+
+
+def case_summary(spec: CaseSpec, result: dict) -> dict:
+    """The ``summary.json`` entry of one case."""
+    arrays, stats = result["arrays"], result["stats"]
+    disp = arrays["tip_m"] - arrays["settled_tip_m"]
+    mag = np.linalg.norm(disp, axis=1) if len(disp) else np.zeros(1)
+    entry = {
+        "kind": spec.kind, "load": spec.load, "frames": int(len(arrays["time_s"])),
+        "complete": bool(arrays["complete"]),
+        **{k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+           for k, v in stats.items()},
+        "final_tip_displacement_mm": (disp[-1] * 1e3).tolist() if len(disp) else None,
+        "peak_tip_displacement_mm": float(mag.max() * 1e3),
+        "peak_stretch": float(arrays["peak_stretch"].max()) if len(disp) else None,
+        "contact": stats.get("contact", "off"),
+    }
+    if spec.kind == "level":
+        entry["level"] = spec.level
+    if spec.seed >= 0:
+        entry["seed"] = spec.seed
+    if result["failure"] is not None:
+        entry["failure"] = str(result["failure"])
+    return entry
+
+
+def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
+             quasi_static: bool | None = None, duration: float | None = None,
+             mesh=None, command: str = "", stream=sys.stderr, exporters=None,
+             jobs: int | None = 1) -> dict:
+    """Simulate ``cases`` of ``scene`` and write ``out_dir/<case>.npz`` and ``summary.json``.
+
+    Args:
+        exporters: A :class:`warpfinger.cli.export.Exporters` (USD, rerun, ParaView); each
+            finished case is written to them from its saved file, exactly as
+            ``warpfinger export`` would.
+        jobs: Worker processes running cases side by side (None: min(cases, CPU cores)).
+            The settled state is computed once here and handed to every worker, so each
+            case's arrays are bit for bit those of ``jobs=1``; files, exports and the
+            summary are still written in case order.
+
+    Returns:
+        The summary (also written to ``summary.json`` after every case).
+
+    Raises:
+        WarpfingerError: a case that blew up (after its good frames were written).
+    """
+    import warp as wp
+
+    from warpfinger import __version__
+    from warpfinger.geometry.mesher import build_mesh
+
+    job_count = _job_count(jobs, len(cases))
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    mesh = build_mesh(scene) if mesh is None else mesh
+    runner = CaseRunner(scene, mesh, device=device, quasi_static=quasi_static,
+                        duration=duration, stream=stream)
+    summary = {"scene": scene.name, "warpfinger_version": __version__,
+               "warp_version": wp.config.version, "device": device,
+               "solver": scene.solver.kind, "quasi_static": runner.quasi_static,
+               "command": command, "node_count": mesh.node_count, "tet_count": mesh.tet_count,
+               "cases": _earlier_cases(out_dir, mesh)}
+    for spec, result in _case_results(runner, cases, job_count, stream):
+        summary["cases"][spec.name] = dict(case_summary(spec, result), command=command)
+        if result["failure"] is None:
+            path = write_case(out_dir, result["arrays"])
+            if exporters is not None:
+                _export_case(exporters, path)
+        elif len(result["arrays"]["time_s"]):
+            write_case(out_dir, result["arrays"], partial=True)
+        write_json(out_dir / "summary.json", summary)
+        if result["failure"] is not None:
+            raise result["failure"]
+    return summary
+
+
+# --- cases side by side in worker processes ------------------------------------------------
+
+
+def _job_count(jobs: int | None, case_count: int) -> int:
+    """Worker count: ``jobs``, or min(cases, usable CPU cores) for None; at least 1."""
+    if jobs is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+            os.cpu_count() or 1)
+        return max(1, min(case_count, cores))
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
+        raise WarpfingerError(f"jobs = {jobs!r}: must be a positive whole number")
+    return min(jobs, max(case_count, 1))
+
+
+def _case_results(runner: CaseRunner, cases: list[CaseSpec], jobs: int, stream):
+    """Yield (spec, result) in case order, from this process or from ``jobs`` workers."""
+    if jobs <= 1:
+        for spec in cases:
+            yield spec, runner.run(spec)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    runner.settle()   # once, here: every worker starts from these very bits
+    settled = {name: getattr(runner._settled, name).numpy() for name in _STATE_ARRAYS}
+    init = (runner.scene, runner.mesh, str(runner.model.device), runner.quasi_static,
+            runner.duration, stream is not None, settled, runner._settle_result)
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
+                               initializer=_worker_init, initargs=init)
+    try:
+        futures = [pool.submit(_worker_run, spec) for spec in cases]
+        for spec, future in zip(cases, futures):
+            result = future.result()
+            result["failure"] = _rebuild_failure(result["failure"])
+            yield spec, result
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+_STATE_ARRAYS = ("particle_q", "particle_q_lo", "particle_qd", "particle_f", "node_volume")
+_worker_runner: CaseRunner | None = None
+
+
+class _LineStream:
+    """Progress for a worker: line by line (no terminal redraws mixing with other workers)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def isatty(self) -> bool:
+        return False
+
+    def write(self, text: str) -> None:
+        self._stream.write(text)
+
+    def flush(self) -> None:
+        self._stream.flush()
+
+
+def _worker_init(scene, mesh, device, quasi_static, duration, show_progress, settled,
+                 settle_result) -> None:
+    """Build this worker's runner and give it the parent's settled state."""
+    global _worker_runner
+    import warp as wp
+
+    exit_with_parent(os.getppid())
+    wp.config.quiet = True
+    runner = CaseRunner(scene, mesh, device=device, quasi_static=quasi_static,
+                        duration=duration, stream=_LineStream(sys.stderr) if show_progress
+                        else None)
+    state = runner.model.state()
+    for name in _STATE_ARRAYS:
+        getattr(state, name).assign(settled[name])
+    runner._settled, runner._settle_result = state, settle_result
+    _worker_runner = runner
+
+
+def exit_with_parent(parent: int, period: float = 2.0) -> None:
+    """End this process once ``parent`` is gone.
+
+    A worker whose parent was killed (SIGTERM or SIGKILL, which it cannot forward; Ctrl-C
+    reaches the whole process group) would otherwise go on simulating, unseen, on a core
+    the user believes free. A daemon thread checks every ``period`` seconds whether this
+    process has been re-parented.
+    """
+    import threading
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="warpfinger-parent-watch").start()
+
+
+def _worker_run(spec: CaseSpec) -> dict:
+    """Run one case in a worker; its failure travels as (class, message, attributes)."""
+    result = _worker_runner.run(spec)
+    exc = result["failure"]
+    if exc is not None:
+        result["failure"] = (type(exc), str(exc), dict(vars(exc)))
+    return result
+
+
+def _rebuild_failure(failure):
+    """The exception a worker reported, rebuilt with its message and attributes."""
+    if failure is None:
+        return None
+    cls, message, attrs = failure
+    exc = cls.__new__(cls)
+    Exception.__init__(exc, message)
+    exc.__dict__.update(attrs)
+    return exc

@@ -1,0 +1,1 @@
+"""Time stepping and equilibrium: explicit dynamics, XPBD, Newton statics."""

@@ -1,0 +1,1 @@
+"""Studies over runs: the sensor sweep, the paper's study and its report."""
