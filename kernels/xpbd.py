@@ -33,7 +33,7 @@ What it costs: every function of I1b has zero gradient at rest (I1b is stationar
 F = I), so the denominator holds only alpha~_e there, and this constraint acts as an
 explicit force within the iteration (dx = h^2 M^-1 f_dev, less what was applied).
 The substep must then resolve the shear waves, h < 1 / omega_shear (see
-``warpfinger.solvers.xpbd``); the stiff part of the body, the volume term, is implicit.
+``warpfinger.fem.solvers.xpbd``); the stiff part of the body, the volume term, is implicit.
 
 Volumetric term, two options (the explicit solver's)
 ----------------------------------------------------

@@ -20,7 +20,7 @@ from warpfinger.geometry.mesh import TetMesh, boundary_faces, orient_tets
 from warpfinger.geometry.mesher import _KUHN
 from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
-from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.explicit import SolverExplicit
 
 wp.init()
 U32 = 2.0**-24

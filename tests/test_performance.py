@@ -30,7 +30,7 @@ from warpfinger.fem.model import build_model
 from warpfinger.run.runs import load_run
 from warpfinger.scene import load_scene
 from warpfinger.run.simulate import simulate
-from warpfinger.solvers.explicit import _VOLUMETRIC, SolverExplicit
+from warpfinger.fem.solvers.explicit import _VOLUMETRIC, SolverExplicit
 
 wp.init()
 U32 = 2.0**-24

@@ -21,7 +21,7 @@ from warpfinger.geometry.mesh import (TetMesh, boundary_faces, cavity_volumes, f
 from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
-from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.explicit import SolverExplicit
 
 wp.init()
 U32 = 2.0**-24  # float32 unit roundoff

@@ -123,7 +123,7 @@ def test_second_run_adds_its_cases_to_the_summary(beam_run, tmp_path):
 
 def test_blow_up_keeps_good_frames_and_names_the_step(tmp_path, monkeypatch):
     from warpfinger.run.simulate import CaseRunner
-    from warpfinger.solvers.explicit import SolverExplicit
+    from warpfinger.fem.solvers.explicit import SolverExplicit
 
     scene = load_scene("cantilever", COARSE)
     real_dt, real_settle = SolverExplicit.stable_dt, CaseRunner.settle

@@ -8,8 +8,8 @@ from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
 from warpfinger.fem.smoothing import TET_EDGES, edge_domains
-from warpfinger.solvers.explicit import SolverExplicit
-from warpfinger.solvers.static import SolverStatic
+from warpfinger.fem.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.static import SolverStatic
 
 wp.init()
 
@@ -104,7 +104,7 @@ def test_free_body_has_six_zero_modes_and_the_edge_scheme_is_softer():
 
 def test_xpbd_refuses_the_edge_scheme():
     from warpfinger.errors import SceneError
-    from warpfinger.solvers.xpbd import SolverXPBD
+    from warpfinger.fem.solvers.xpbd import SolverXPBD
 
     with pytest.raises(SceneError, match="deviatoric"):
         load_scene("cantilever", ['solver.kind="xpbd"', 'solver.deviatoric="edge"'])

@@ -1,4 +1,4 @@
-"""The explicit solver (warpfinger.solvers.explicit, kernels/fem.py) against closed forms.
+"""The explicit solver (warpfinger.fem.solvers.explicit, kernels/fem.py) against closed forms.
 
 Energy and forces (forces are minus the gradient of the discrete energy, both volumetric
 options), homogeneous uniaxial tension against the compressible Yeoh closed form, the
@@ -25,8 +25,8 @@ from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import DOF_ALL, build_model
 from warpfinger.scene import load_scene
 from warpfinger.fem.smoothing import edge_domains
-from warpfinger.solvers.explicit import DEFAULT_CFL, SimulationError, SolverExplicit
-from warpfinger.solvers.static import SolverStatic
+from warpfinger.fem.solvers.explicit import DEFAULT_CFL, SimulationError, SolverExplicit
+from warpfinger.fem.solvers.static import SolverStatic
 
 wp.init()
 U32 = 2.0**-24  # float32 unit roundoff

@@ -1,4 +1,4 @@
-"""The Newton static solver (warpfinger.solvers.static) against derivatives and the relaxation.
+"""The Newton static solver (warpfinger.fem.solvers.static) against derivatives and the relaxation.
 
 Its tangent is checked against central differences of its residual, its residual against
 central differences of its energy, its residual against the Warp force kernels, and its
@@ -17,8 +17,8 @@ from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solvers.explicit import SimulationError, SolverExplicit
-from warpfinger.solvers.static import SolverStatic
+from warpfinger.fem.solvers.explicit import SimulationError, SolverExplicit
+from warpfinger.fem.solvers.static import SolverStatic
 
 wp.init()
 
@@ -216,7 +216,7 @@ def test_same_numbers_twice_and_bad_input():
 def test_closest_weights_match_the_kernel_and_the_distance():
     from tests.test_contact import _closest_kernel, point_triangle_distance
 
-    from warpfinger.solvers.static import closest_weights
+    from warpfinger.fem.solvers.static import closest_weights
 
     rng = np.random.default_rng(3)
     n = 400
@@ -283,7 +283,7 @@ def test_quasi_static_frames_by_newton_are_linear_in_a_small_load(tmp_path):
 def test_a_frame_past_a_limit_point_is_relaxed(tmp_path, monkeypatch):
     from warpfinger.run.cases import plan_cases
     from warpfinger.run.simulate import simulate
-    from warpfinger.solvers.static import NewtonFailure
+    from warpfinger.fem.solvers.static import NewtonFailure
 
     real = SolverStatic.solve
 

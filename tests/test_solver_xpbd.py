@@ -15,8 +15,8 @@ from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solvers.explicit import SimulationError, SolverExplicit
-from warpfinger.solvers.xpbd import SolverXPBD, greedy_colours
+from warpfinger.fem.solvers.explicit import SimulationError, SolverExplicit
+from warpfinger.fem.solvers.xpbd import SolverXPBD, greedy_colours
 
 wp.init()
 U32 = 2.0**-24  # float32 unit roundoff
@@ -74,7 +74,7 @@ def test_deviatoric_constraint_gradient_matches_finite_differences():
 
 
 def test_nodal_volume_constraint_gradient_matches_finite_differences():
-    from warpfinger.solvers.xpbd import _Stars
+    from warpfinger.fem.solvers.xpbd import _Stars
 
     _, model = stretched_cube(1.0)
     model.free_constraints()

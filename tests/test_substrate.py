@@ -112,7 +112,7 @@ def test_uniform_stretch_carries_e_t_w_strain(finger):
 
 def test_time_step_bound_covers_the_bars(finger):
     _, _, model, sub = finger
-    from warpfinger.solvers.explicit import SolverExplicit
+    from warpfinger.fem.solvers.explicit import SolverExplicit
 
     state = model.state()
     solver = SolverExplicit(model, None)
@@ -165,7 +165,7 @@ def test_case_runner_bonds_the_films_only_when_enabled():
 @pytest.mark.slow
 def test_film_holds_the_bottom_face_strain_under_pressure():
     from warpfinger.sensing.probes import make_probes
-    from warpfinger.solvers.explicit import SolverExplicit
+    from warpfinger.fem.solvers.explicit import SolverExplicit
 
     # Coarse finger from rest under gravity and 4 kPa (the gaps stay open: contact off),
     # quasi-static. The bare bottom face strains by 1-4 % at the sensors as the finger

@@ -68,7 +68,7 @@ class WarpExplicit:
                  deviatoric: str | None = None):
         from warpfinger.fem.contact import ContactPenalty
         from warpfinger.fem.model import build_model
-        from warpfinger.solvers.explicit import SolverExplicit
+        from warpfinger.fem.solvers.explicit import SolverExplicit
 
         self.model = build_model(scene, mesh)
         cp = ContactPenalty.from_config(self.model, scene.contact) if contact else None
@@ -96,7 +96,7 @@ def legacy_solver_class():
     """SolverExplicit with the element force pass of before (F, ``yeoh_dev_pk1``, ``pow``;
     element deviatoric strain)."""
     from warpfinger.kernels import fem
-    from warpfinger.solvers.explicit import _VOLUMETRIC, SolverExplicit
+    from warpfinger.fem.solvers.explicit import _VOLUMETRIC, SolverExplicit
 
     class Legacy(SolverExplicit):
         def _force_launches(self, state, control, elastic, record):
@@ -128,7 +128,7 @@ class NumpyStep:
         self.x = model.rest_positions_np.copy()
         self.v = np.zeros_like(self.x)
         self.target = model.rest_positions_np
-        from warpfinger.solvers.explicit import SolverExplicit
+        from warpfinger.fem.solvers.explicit import SolverExplicit
         self.dt = SolverExplicit(model, scene.solver).stable_dt(model.state())
         self.run(1)
 
@@ -163,7 +163,7 @@ class NewtonSemiImplicit:
         self.s0, self.s1 = self.model.state(), self.model.state()
         self.control = self.model.control()
         from warpfinger.fem.model import build_model
-        from warpfinger.solvers.explicit import SolverExplicit
+        from warpfinger.fem.solvers.explicit import SolverExplicit
         m = build_model(scene, mesh)
         self.dt = SolverExplicit(m, scene.solver).stable_dt(m.state())
         self.run(5)
@@ -177,11 +177,11 @@ class NewtonSemiImplicit:
 
 
 class XPBD:
-    """warpfinger.solvers.xpbd.SolverXPBD.step (one substep) with pressure, clamp, gravity."""
+    """warpfinger.fem.solvers.xpbd.SolverXPBD.step (one substep) with pressure, clamp, gravity."""
 
     def __init__(self, scene, mesh):
         from warpfinger.fem.model import build_model
-        from warpfinger.solvers.xpbd import SolverXPBD
+        from warpfinger.fem.solvers.xpbd import SolverXPBD
 
         self.model = build_model(scene, mesh)
         self.solver = SolverXPBD(self.model, scene.solver)
@@ -209,7 +209,7 @@ def contenders(scene, mesh, quick: bool) -> dict:
     except ImportError:
         pass
     try:
-        from warpfinger.solvers.xpbd import SolverXPBD  # noqa: F401
+        from warpfinger.fem.solvers.xpbd import SolverXPBD  # noqa: F401
         out["xpbd substep"] = lambda: XPBD(scene, mesh)
     except ImportError:
         pass

@@ -20,7 +20,7 @@ import warp as wp
 from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
-from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.explicit import SolverExplicit
 
 
 def warmed_up(overrides, device: str, max_size_mm: float | None, pressure: float):

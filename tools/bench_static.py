@@ -30,8 +30,8 @@ from warpfinger.fem.model import build_model
 from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
 from warpfinger.run.simulate import RELAX_TOL
-from warpfinger.solvers.explicit import SolverExplicit
-from warpfinger.solvers.static import SolverStatic
+from warpfinger.fem.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.static import SolverStatic
 
 SECTION = "Static solves: Newton against dynamic relaxation (tools/bench_static.py)"
 

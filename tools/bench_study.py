@@ -169,7 +169,7 @@ def jobs_text(command: str) -> str:
 
 
 def solver_safety(scene) -> str:
-    from warpfinger.solvers.explicit import DEFAULT_CFL
+    from warpfinger.fem.solvers.explicit import DEFAULT_CFL
 
     s = scene.solver.cfl_safety
     return f"{s:g}" if s is not None else f"{DEFAULT_CFL[scene.solver.volumetric]:g}, the default"

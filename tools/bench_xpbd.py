@@ -30,8 +30,8 @@ from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solvers.explicit import SolverExplicit
-from warpfinger.solvers.xpbd import SolverXPBD
+from warpfinger.fem.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.xpbd import SolverXPBD
 
 ROOT = Path(__file__).resolve().parents[1]
 SECTION = "XPBD solver against the explicit solver (tools/bench_xpbd.py)"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from types import SimpleNamespace
 
-from warpfinger.solvers.static import NewtonFailure, SolverStatic
+from warpfinger.fem.solvers.static import NewtonFailure, SolverStatic
 
 
 class NewtonAsRelax:

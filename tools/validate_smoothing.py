@@ -23,7 +23,7 @@ from warpfinger.fem.contact import ContactPenalty
 from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
-from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.explicit import SolverExplicit
 from validation_md import write_section
 
 

@@ -26,7 +26,7 @@ from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.explicit import SolverExplicit
 from newton_relax import NewtonAsRelax
 from validation_md import write_section
 

@@ -39,7 +39,7 @@ from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.run.runs import load_run
 from warpfinger.scene import scene_from_dict
-from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.explicit import SolverExplicit
 
 SECTION = "Explicit solver: which elements set the step"
 

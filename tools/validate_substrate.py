@@ -20,7 +20,7 @@ from warpfinger.fem.model import build_model
 from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
 from warpfinger.sensing.sensors import axial_strain, paper_points_x
-from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.explicit import SolverExplicit
 from warpfinger.fem.substrate import SubstrateStrip
 from validation_md import write_section
 

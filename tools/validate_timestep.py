@@ -44,7 +44,7 @@ from warpfinger.scene import apply_override, scene_from_dict
 from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.run.runs import load_case, load_run
-from warpfinger.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.explicit import SolverExplicit
 
 SECTION = "Explicit solver: time step against the stability limit"
 

@@ -25,8 +25,8 @@ from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
-from warpfinger.solvers.explicit import SimulationError, SolverExplicit
-from warpfinger.solvers.xpbd import SolverXPBD
+from warpfinger.fem.solvers.explicit import SimulationError, SolverExplicit
+from warpfinger.fem.solvers.xpbd import SolverXPBD
 from bench_xpbd import _Config, level_finger, run
 from validation_md import write_section
 

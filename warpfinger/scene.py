@@ -439,7 +439,7 @@ class SolverConfig:
     cfl_safety: float | None = _key("cfl_safety", rule=FRACTION, default=None)
     """Explicit solver: fraction of the estimated stable time step that is used; absent,
     0.75 with ``volumetric = "nodal"`` and 0.5 with ``"element"``, by the measured margins
-    of the estimate (``warpfinger.solvers.explicit``, VALIDATION.md)."""
+    of the estimate (``warpfinger.fem.solvers.explicit``, VALIDATION.md)."""
     damping: float = _key("damping_per_s", rule=NONNEG, default=0.0)
     """Mass-proportional damping rate alpha [1/s] (force -alpha m v)."""
     quasi_static: bool = _key("quasi_static", bool, default=False)

@@ -95,11 +95,11 @@ def build_batch(scene, meshes: list[TetMesh], device: str = "cpu"):
 
     Returns:
         (model, solver, layout): a :class:`~warpfinger.fem.model.Model`, its
-        :class:`~warpfinger.solvers.explicit.SolverExplicit` (no contact) and the
+        :class:`~warpfinger.fem.solvers.explicit.SolverExplicit` (no contact) and the
         :class:`BatchLayout`.
     """
     from warpfinger.fem.model import build_model
-    from warpfinger.solvers.explicit import SolverExplicit
+    from warpfinger.fem.solvers.explicit import SolverExplicit
 
     mesh, layout = batch_meshes(meshes)
     model = build_model(scene, mesh, device=device)

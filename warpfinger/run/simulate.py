@@ -78,7 +78,7 @@ class CaseRunner:
                  duration: float | None = None, stream=sys.stderr):
         from warpfinger.fem.contact import ContactPenalty
         from warpfinger.fem.model import build_model
-        from warpfinger.solvers.explicit import SolverExplicit
+        from warpfinger.fem.solvers.explicit import SolverExplicit
         from warpfinger.fem.substrate import SubstrateStrip
 
         if quasi_static is not None and quasi_static != scene.solver.quasi_static:
@@ -102,7 +102,7 @@ class CaseRunner:
             raise WarpfingerError(f"[substrate] enabled = true: the {scene.solver.kind} solver "
                                   "has no substrate; use solver.kind = 'explicit'")
         if scene.solver.kind == "xpbd":
-            from warpfinger.solvers.xpbd import SolverXPBD
+            from warpfinger.fem.solvers.xpbd import SolverXPBD
 
             self.solver = SolverXPBD(self.model, scene.solver, contact=self.contact)
         else:
@@ -111,7 +111,7 @@ class CaseRunner:
         self.equilibrium = _equilibrium_method(scene, self.substrate)
         self.static = None
         if self.equilibrium == "newton":
-            from warpfinger.solvers.static import SolverStatic
+            from warpfinger.fem.solvers.static import SolverStatic
 
             self.static = SolverStatic(self.model, scene.solver, contact=self.contact)
         self.node_mass = self.model.node_mass.numpy().astype(np.float64)
@@ -180,7 +180,7 @@ class CaseRunner:
             r = self.solver.relax(state, control, tol=RELAX_TOL)
             return Equilibrium("relax", int(r.steps), float(r.residual), float(r.motion),
                                bool(r.converged))
-        from warpfinger.solvers.static import NewtonFailure
+        from warpfinger.fem.solvers.static import NewtonFailure
 
         try:
             r = self.static.solve(state, control, tol=RELAX_TOL, previous=previous)

@@ -57,7 +57,7 @@ import warp as wp
 from warpfinger.kernels import fem
 from warpfinger.kernels import xpbd as kx
 from warpfinger.fem.model import Control, Model, State
-from warpfinger.solvers.explicit import (RelaxResult, SimulationError, SolverExplicit,
+from warpfinger.fem.solvers.explicit import (RelaxResult, SimulationError, SolverExplicit,
                                         deviatoric_scheme)
 
 __all__ = ["SolverXPBD", "SimulationError", "RelaxResult", "greedy_colours"]

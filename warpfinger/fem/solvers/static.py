@@ -62,7 +62,7 @@ import scipy.sparse.linalg as spla
 
 from warpfinger.fem.model import Model, State, Control
 from warpfinger.fem.reference_numpy import ReferenceModel, elastic_forces, pressure_forces
-from warpfinger.solvers.explicit import SimulationError, deviatoric_scheme
+from warpfinger.fem.solvers.explicit import SimulationError, deviatoric_scheme
 
 _H = 1.0e-30
 """Complex step [m]: far below any length, so Im f(x + i h) / h is f'(x) to rounding."""
