@@ -39,13 +39,6 @@ import warp as wp
 
 
 @wp.func
-def bar_energy(xa: wp.vec3, xc: wp.vec3, rest_length: float, k: float):
-    """(k / 2) (|xc - xa| - L0)^2 [J]."""
-    stretch = wp.length(xc - xa) - rest_length
-    return 0.5 * k * stretch * stretch
-
-
-@wp.func
 def bar_force(xa: wp.vec3, xc: wp.vec3, rest_length: float, k: float):
     """Force on node c, -dE/dxc = -k (L - L0) n [N] (node a gets its negative)."""
     d = xc - xa
@@ -68,15 +61,3 @@ def bar_force_kernel(q: wp.array(dtype=wp.vec3), q_lo: wp.array(dtype=wp.vec3),
     wp.atomic_add(f, c, fc)
     wp.atomic_sub(f, a, fc)
 
-
-@wp.kernel
-def bar_energy_kernel(q: wp.array(dtype=wp.vec3), q_lo: wp.array(dtype=wp.vec3),
-                      bars: wp.array(dtype=wp.int32, ndim=2),
-                      rest_length: wp.array(dtype=float), stiffness: wp.array(dtype=float),
-                      energy: wp.array(dtype=float)):
-    """energy[b] = E_b [J] of each bar."""
-    b = wp.tid()
-    a = bars[b, 0]
-    c = bars[b, 1]
-    xc = (q[c] - q[a]) + (q_lo[c] - q_lo[a])
-    energy[b] = bar_energy(wp.vec3(0.0), xc, rest_length[b], stiffness[b])

@@ -22,7 +22,7 @@ def test_mesh_json_summary(capsys):
                 "pressure_face_count", "fixed_node_count", "chamber_count", "cavity_count",
                 "min_tet_volume_mm3"}
     assert required <= set(s)
-    # GEOMETRY.md volumes hold at any resolution.
+    # docs/geometry.md volumes hold at any resolution.
     assert s["solid_volume_mm3"] == pytest.approx(28899.0, rel=1e-10)
     assert s["cavity_volume_mm3"] == pytest.approx(13521.0, rel=1e-10)
     assert s["max_size_mm"] == 6.0

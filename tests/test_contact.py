@@ -334,7 +334,7 @@ def test_scene_contact_section():
     s = load_scene("pneunet")
     c = s.contact
     assert c.enabled and c.thickness == 2e-4 and c.exclusion == 5e-4
-    # The skin is thin against the 2.5 mm gaps between chambers (GEOMETRY.md).
+    # The skin is thin against the 2.5 mm gaps between chambers (docs/geometry.md).
     assert c.thickness <= 0.2e-3 and c.thickness < s.geometry.gap / 10
     model = build_model(s, __import__("warpfinger.geometry.mesher", fromlist=["x"]).build_mesh(
         load_scene("pneunet", ["mesh.max_size_mm=8", "mesh.min_layers=1"])))

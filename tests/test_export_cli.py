@@ -78,7 +78,7 @@ def test_vtk_needs_the_volume_arrays(tmp_path, capsys):
 
 
 def test_interrupt_leaves_no_partial_file(run_dir, tmp_path, monkeypatch, capsys):
-    from warpfinger.export import usd
+    from warpfinger.export import usd as export_usd
 
     calls = {"n": 0}
     original = export_usd.ExporterUSD.add_frame

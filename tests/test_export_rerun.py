@@ -24,7 +24,10 @@ from warpfinger.export.rerun import (ExporterRerun, export_run_rerun, grpc_url, 
 from warpfinger.run.runs import load_run  # noqa: E402
 
 ENTITY_LEAVES = {"surface", "sensors", "paper_points", "tip", "tip_path", "plots/pressure_kpa",
-                 "plots/tip_mm", "plots/deflection_mm", "plots/bend_deg"}
+                 "plots/tip_mm", "plots/deflection_mm/sites", "plots/deflection_mm/points",
+                 "plots/bend_deg/sites", "plots/bend_deg/points"}
+PAPER_SITES = [4, 9, 14, 19]
+"""Sites x_i = k + i (L - k) / 25: the paper's points 2-5 are sites i = 5, 10, 15, 20."""
 
 
 def read_rrd(path, timeline="sim_time"):
@@ -94,8 +97,12 @@ def test_scalar_series_match_the_case(run, recording):
     np.testing.assert_allclose([v[0] for _, v in pressure], case["pressure_pa"][:, 0] / 1e3)
     tip = np.array([v for _, v in rows[("/p19kPa/plots/tip_mm", "Scalars:scalars")]])
     np.testing.assert_allclose(tip, case.tip_displacement * 1e3, atol=1e-9)
-    deflection = np.array([v for _, v in rows[("/p19kPa/plots/deflection_mm", "Scalars:scalars")]])
+    deflection = np.array([v for _, v in rows[("/p19kPa/plots/deflection_mm/sites",
+                                                 "Scalars:scalars")]])
     assert deflection.shape == (len(case.time), 20)
+    points = np.array([v for _, v in rows[("/p19kPa/plots/deflection_mm/points",
+                                             "Scalars:scalars")]])
+    np.testing.assert_array_equal(points, deflection[:, PAPER_SITES])
     # The fixture bends the bottom line as an arc: site z = -R (1 - cos(kappa (x - k))).
     info = case_info(case)
     from export_fixtures import FREE_BEND_RAD, coarse_finger
@@ -105,7 +112,7 @@ def test_scalar_series_match_the_case(run, recording):
     z = -(1.0 - np.cos(kappa * (info.site_x - geo.fixed_length))) / kappa
     # bottom line sampled every 1 mm: chord error <= kappa h^2 / 8 ~ 2e-6 m
     np.testing.assert_allclose(deflection[4] / 1e3, z, atol=5e-6)
-    names = rows[("/p19kPa/plots/deflection_mm", "SeriesLines:names")]
+    names = rows[("/p19kPa/plots/deflection_mm/sites", "SeriesLines:names")]
     assert len(names) == 1 and names[0][0] is None  # static, once
 
 
@@ -119,7 +126,7 @@ def test_bend_series_is_the_end_tangent_bend_of_sensors_py(run, recording):
     _, rows = recording
     case = next(c for c in run if c.name == "p19kPa")
     info = case_info(case)
-    bend = np.radians([v for _, v in rows[("/p19kPa/plots/bend_deg", "Scalars:scalars")]])
+    bend = np.radians([v for _, v in rows[("/p19kPa/plots/bend_deg/sites", "Scalars:scalars")]])
     expect = read(case["bottom_line_s_m"], case["bottom_line_m"], case["settled_bottom_line_m"],
                   info.site_x, "bend", info.sensor_length)
     np.testing.assert_allclose(bend, expect, rtol=1e-12, atol=1e-15)
@@ -147,18 +154,147 @@ def test_tip_path_is_a_line_strip_of_the_tip(run, recording):
     assert len(rows[("/p19kPa/sensors", "Points3D:labels")]) == 1
 
 
-def test_blueprint_puts_3d_beside_the_plots(run, recording):
-    path, _ = recording
+def read_blueprint(path):
+    """{entity: {component: value}} of the recording's one blueprint (the last value)."""
     reader = RrdReader(path)
     assert len(reader.blueprints()) == 1
-    kinds, names = [], []
+    out = defaultdict(dict)
     for chunk in reader.stream(store=reader.blueprints()[0]):
         batch = chunk.to_record_batch()
-        if "ViewBlueprint:class_identifier" in batch.schema.names:
-            kinds += batch.column("ViewBlueprint:class_identifier").to_pylist()
-            names += batch.column("ViewBlueprint:display_name").to_pylist()
-    assert sorted(k[0] for k in kinds) == ["3D", "3D"] + ["TimeSeries"] * 4
-    assert {"p04kPa", "p19kPa", "pressure [kPa]"} <= {n[0] for n in names}
+        for name in batch.schema.names:
+            if ":" in name:
+                values = [v for v in batch.column(name).to_pylist() if v is not None]
+                if values:
+                    out[chunk.entity_path][name] = values[-1]
+    return out
+
+
+def blueprint_tabs(bp):
+    """{tab name: (3D view entity, [time-series view entities])} of the root Tabs."""
+    import uuid
+
+    root = uuid.UUID(bytes=bytes(bp["/viewport"]["ViewportBlueprint:root_container"][0]))
+    tabs = {}
+    for child in bp[f"/container/{root}"]["ContainerBlueprint:contents"]:
+        tab = bp[f"/{child}"]
+        views, stack = [], list(tab["ContainerBlueprint:contents"])
+        while stack:
+            item = stack.pop(0)
+            if item.startswith("container/"):
+                stack += bp[f"/{item}"]["ContainerBlueprint:contents"]
+            else:
+                views.append(f"/{item}")
+        three = [v for v in views if bp[v]["ViewBlueprint:class_identifier"] == ["3D"]]
+        series = [v for v in views if bp[v]["ViewBlueprint:class_identifier"] == ["TimeSeries"]]
+        tabs[tab["ContainerBlueprint:display_name"][0]] = (three, series)
+    return tabs
+
+
+def in_view(points, position, target, eye_up, fov_y_deg, aspect):
+    """Where each point lands in a pinhole view, as fractions of the half field: (n, 2).
+
+    forward f = (target - eye) / |.|, right = f x up / |.|, up' = right x f; a point p at
+    depth (p - eye) . f > 0 is in the field when |(p - eye) . right| / depth <= aspect
+    tan(fov_y / 2) and |(p - eye) . up'| / depth <= tan(fov_y / 2).
+    """
+    f = np.subtract(target, position)
+    f /= np.linalg.norm(f)
+    right = np.cross(f, eye_up)
+    right /= np.linalg.norm(right)
+    up = np.cross(right, f)
+    rel = np.asarray(points) - position
+    depth = rel @ f
+    assert np.all(depth > 0)
+    ty = np.tan(np.radians(fov_y_deg) / 2)
+    return np.column_stack([(rel @ right) / depth / (aspect * ty), (rel @ up) / depth / ty])
+
+
+def box_corners(lo, hi):
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
+                     for z in (lo[2], hi[2])])
+
+
+def test_blueprint_has_a_tab_per_case_and_a_comparison(run, recording):
+    path, _ = recording
+    bp = read_blueprint(path)
+    tabs = blueprint_tabs(bp)
+    assert list(tabs) == [c.name for c in run] + ["compare cases"]
+    for case in run:
+        three, series = tabs[case.name]
+        assert len(three) == 1 and bp[three[0]]["ViewBlueprint:space_origin"] == [f"/{case.name}"]
+        # The case's plots hold that case's entities only: origin under /<case>/plots and
+        # a query relative to it.
+        origins = sorted(bp[v]["ViewBlueprint:space_origin"][0] for v in series)
+        assert origins == sorted(f"/{case.name}/plots/{leaf}" for leaf in
+                                 ("pressure_kpa", "tip_mm", "deflection_mm", "bend_deg"))
+        for v in series:
+            assert bp[f"{v}/ViewContents"]["ViewContents:query"] == ["$origin/**"]
+    _, compare = tabs["compare cases"]
+    queries = [q for v in compare for q in bp[f"{v}/ViewContents"]["ViewContents:query"]]
+    assert {f"+ /{c.name}/plots/tip_mm" for c in run} <= set(queries)
+
+
+def test_each_case_camera_frames_the_settled_finger_and_its_motion(run, recording):
+    from warpfinger.export.rerun import EYE_FOV_Y_DEG, EYE_MIN_ASPECT
+
+    path, _ = recording
+    bp = read_blueprint(path)
+    tabs = blueprint_tabs(bp)
+    for case in run:
+        eye = bp[f"{tabs[case.name][0][0]}/EyeControls3D"]
+        position, target = np.array(eye["EyeControls3D:position"][0]), \
+            np.array(eye["EyeControls3D:look_target"][0])
+        up = np.array(eye["EyeControls3D:eye_up"][0])
+        settled = np.asarray(case["surface_points_m"][0], np.float64)
+        lo, hi = settled.min(axis=0), settled.max(axis=0)
+        # float32 storage: 1e-7 m.
+        assert np.all(target >= lo - 1e-7) and np.all(target <= hi + 1e-7)
+        # rerun's eye: a 55 deg vertical field (Eye::DEFAULT_FOV_Y); framed for panels at
+        # least EYE_MIN_ASPECT wide per unit height. Every corner of the settled box, and
+        # every tip position of the case, inside the field (fraction <= 1).
+        assert EYE_FOV_Y_DEG == 55.0
+        corners = in_view(box_corners(lo, hi), position, target, up, EYE_FOV_Y_DEG,
+                          EYE_MIN_ASPECT)
+        assert np.abs(corners).max() <= 1.0 + 1e-5
+        tips = in_view(case["tip_m"], position, target, up, EYE_FOV_Y_DEG, EYE_MIN_ASPECT)
+        assert np.abs(tips).max() <= 1.0 + 1e-5
+        # ... and not from afar: the box fills a good part of the view (the distance is
+        # EYE_MARGIN = 1.1 times the least that frames the case's motion).
+        assert np.abs(corners).max() >= 0.5
+
+
+def test_sensor_plots_show_the_paper_points_and_hide_the_other_sites(run, recording):
+    path, rows = recording
+    bp = read_blueprint(path)
+    tabs = blueprint_tabs(bp)
+    for case in run:
+        for leaf in ("deflection_mm", "bend_deg"):
+            names = rows[(f"/{case.name}/plots/{leaf}/points", "SeriesLines:names")][0][1]
+            assert names == [f"{case.name} point {j} ({(0.012 + (j - 1) * 0.0212) * 1e3:.1f} mm)"
+                             for j in (2, 3, 4, 5)]
+            assert len(rows[(f"/{case.name}/plots/{leaf}/sites",
+                             "SeriesLines:names")][0][1]) == 20
+            # The case tab's view of this plot hides the candidate sites' entity.
+            view = next(v for v in tabs[case.name][1]
+                        if bp[v]["ViewBlueprint:space_origin"] == [f"/{case.name}/plots/{leaf}"])
+            override = f"{view}/ViewContents/overrides/{case.name}/plots/{leaf}/sites/visualizers"
+            assert bp[override]["EntityBehavior:visible"] == [False]
+        tip = rows[(f"/{case.name}/plots/tip_mm", "SeriesLines:visible_series")][0][1]
+        assert tip == [True, False, True]
+
+
+def test_a_live_viewer_layout_is_replaced_by_the_framed_one(run, tmp_path):
+    # Streaming (simulate --rrd) knows the cases' motion only at the end: the file gets
+    # one blueprint, written at close, with the cameras.
+    with ExporterRerun(tmp_path / "s.rrd", case_names=[c.name for c in run]) as rrd:
+        for case in run:
+            rrd.begin(case_info(case))
+            for frame in case_frames(case):
+                rrd.add_frame(frame)
+            rrd.end()
+    bp = read_blueprint(tmp_path / "s.rrd")
+    tabs = blueprint_tabs(bp)
+    assert all(f"{tabs[c.name][0][0]}/EyeControls3D" in bp for c in run)
 
 
 def test_frame_stride(run, tmp_path):

@@ -178,7 +178,7 @@ def test_interrupted_export_leaves_no_file(run, tmp_path):
 
 
 def test_interrupted_write_keeps_the_old_file(run, tmp_path, monkeypatch):
-    import warpfinger.export.usd as export_usd
+    import warpfinger.run.atomic as atomic
 
     case = next(c for c in run if c.name == "p19kPa")
     old = export_case_usd(case, tmp_path)
@@ -187,7 +187,7 @@ def test_interrupted_write_keeps_the_old_file(run, tmp_path, monkeypatch):
     def interrupted(tmp, path):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(export_usd, "publish_file", interrupted)
+    monkeypatch.setattr(atomic, "publish_file", interrupted)
     with pytest.raises(KeyboardInterrupt):
         export_case_usd(case, tmp_path)
     assert _listing(tmp_path) == ["p19kPa.usdc"]  # no temporary file left beside it
@@ -229,3 +229,36 @@ def test_streaming_with_the_fields_simulate_has(run, tmp_path):
                                   case["surface_points_m"][7])
     ids = UsdGeom.Points(stage.GetPrimAtPath("/Finger/Sensors")).GetIdsAttr().Get()
     assert list(ids) == [1, 2]
+
+
+def test_camera_frustum_holds_the_settled_finger_and_its_tip_path(exported):
+    case, path = exported
+    stage = Usd.Stage.Open(str(path))
+    from pxr import UsdUtils
+
+    # usdview opens on the camera named UsdUtils.GetPrimaryCameraName(); Omniverse on the
+    # layer's cameraSettings:boundCamera.
+    cam_path = f"/Finger/{UsdUtils.GetPrimaryCameraName()}"
+    prim = stage.GetPrimAtPath(cam_path)
+    assert prim.IsA(UsdGeom.Camera)
+    assert stage.GetRootLayer().customLayerData["cameraSettings"]["boundCamera"] == cam_path
+    frustum = UsdGeom.Camera(prim).GetCamera(Usd.TimeCode.Default()).frustum
+    view, proj = frustum.ComputeViewMatrix(), frustum.ComputeProjectionMatrix()
+
+    def ndc(points):
+        # Row vectors: clip = [p 1] V P; inside the frustum when |x|, |y|, |z| <= w, w > 0
+        # (GfFrustum's OpenGL convention, near at z = -w, far at z = +w).
+        out = []
+        for p in np.asarray(points, np.float64):
+            clip = Gf.Vec4d(*p, 1.0) * view * proj
+            assert clip[3] > 0
+            out.append([clip[0] / clip[3], clip[1] / clip[3], clip[2] / clip[3]])
+        return np.array(out)
+
+    settled = np.asarray(case["surface_points_m"][0], np.float64)
+    lo, hi = settled.min(axis=0), settled.max(axis=0)
+    corners = [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    inside = ndc(corners)
+    assert np.abs(inside).max() <= 1.0
+    assert np.abs(inside[:, :2]).max() >= 0.3        # framed, not a speck
+    assert np.abs(ndc(case["tip_m"])).max() <= 1.0   # the tip path too

@@ -19,7 +19,7 @@ def default_mesh():
 
 def test_default_finger_volumes_exact(default_mesh):
     s = default_mesh.summary()
-    # GEOMETRY.md: solid 28,899 mm^3, cavity 13,521 mm^3, one cavity, seven chambers.
+    # docs/geometry.md: solid 28,899 mm^3, cavity 13,521 mm^3, one cavity, seven chambers.
     assert s["solid_volume_mm3"] == pytest.approx(28899.0, rel=VOLUME_RTOL)
     assert s["cavity_volume_mm3"] == pytest.approx(13521.0, rel=VOLUME_RTOL)
     assert (s["cavity_count"], s["chamber_count"]) == (1, 7)
@@ -44,7 +44,7 @@ def test_volumes_exact_for_other_fingers(pneunet_tables, edits, h_mm):
     scene = scene_from_dict(pneunet_tables)
     mesh = build_mesh(scene)
     solid, cavity = pneunet_volumes(scene.geometry)
-    # Closed form of GEOMETRY.md's construction (warpfinger.geometry.boxes.pneunet_volumes).
+    # Closed form of docs/geometry.md's construction (warpfinger.geometry.boxes.pneunet_volumes).
     assert mesh.tet_volumes().sum() == pytest.approx(solid, rel=VOLUME_RTOL)
     assert mesh.cavity_volumes().sum() == pytest.approx(cavity, rel=VOLUME_RTOL)
     assert mesh.cavity_count == 1

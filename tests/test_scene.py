@@ -13,9 +13,9 @@ from warpfinger.scene import apply_override, dump_toml, load_scene, scene_from_d
 def test_default_finger_in_si():
     s = load_scene("pneunet")
     g = s.geometry
-    # GEOMETRY.md: L = 118 mm, W = 15 mm, H = h_b + B = 3 + 23 = 26 mm.
+    # docs/geometry.md: L = 118 mm, W = 15 mm, H = h_b + B = 3 + 23 = 26 mm.
     assert (g.length, g.width, g.height) == (0.118, 0.015, 0.026)
-    # PAPER.md: C10 = 1.58e-2 MPa, mu0 = 2 C10 = 31.6 kPa, rho = 1070 kg/m^3.
+    # docs/paper.md: C10 = 1.58e-2 MPa, mu0 = 2 C10 = 31.6 kPa, rho = 1070 kg/m^3.
     assert s.material.c10 == pytest.approx(15.8e3, rel=1e-15)
     assert s.material.mu == pytest.approx(31.6e3, rel=1e-15)
     # K = 2 mu (1 + nu) / (3 (1 - 2 nu)) with nu = 0.49: 2 * 31.6e3 * 1.49 / 0.06.

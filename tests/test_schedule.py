@@ -25,7 +25,7 @@ REL = 1e-12  # relative rounding tolerance of linear interpolation
 # --- PressurizeHoldRelease -------------------------------------------------------------
 
 def test_pressurize_hold_release_defaults_match_geometry():
-    # GEOMETRY.md: pressurise 0.5 s, hold 0.5 s, release 0.5 s -> duration 1.5 s.
+    # docs/geometry.md: pressurise 0.5 s, hold 0.5 s, release 0.5 s -> duration 1.5 s.
     s = PressurizeHoldRelease(level=10e3)
     assert (s.ramp_s, s.hold_s, s.release_s) == (0.5, 0.5, 0.5)
     assert s.duration_s == 1.5
@@ -222,7 +222,7 @@ def test_csv_bad_value_scale(tmp_path):
 # --- RandomSteps -----------------------------------------------------------------------
 
 def test_random_steps_defaults_match_geometry():
-    # GEOMETRY.md: 3 s of steps every 0.25-0.5 s to U[0, 19] kPa, each by a 0.1 s ramp.
+    # docs/geometry.md: 3 s of steps every 0.25-0.5 s to U[0, 19] kPa, each by a 0.1 s ramp.
     s = RandomSteps(seed=0)
     assert (s.duration_s, s.step_min_s, s.step_max_s) == (3.0, 0.25, 0.5)
     assert (s.level_min, s.level_max, s.ramp_s) == (0.0, 19e3, 0.1)

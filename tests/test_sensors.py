@@ -1,4 +1,4 @@
-"""Sensor models on lines with closed-form answers, candidate sites of GEOMETRY.md, noise.
+"""Sensor models on lines with closed-form answers, candidate sites of docs/geometry.md, noise.
 
 A constant-curvature arc clamped at x = k has tangent angle theta = kappa (x - k), so a
 bend sensor of length l reads kappa l and an inextensible line has zero strain; a

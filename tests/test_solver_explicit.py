@@ -27,6 +27,7 @@ from warpfinger.scene import load_scene
 from warpfinger.fem.smoothing import edge_domains
 from warpfinger.fem.solvers.explicit import DEFAULT_CFL, SimulationError, SolverExplicit
 from warpfinger.fem.solvers.static import SolverStatic
+from warpfinger.fem.solvers.stepping import Stepper
 
 wp.init()
 U32 = 2.0**-24  # float32 unit roundoff
@@ -131,10 +132,12 @@ def test_forces_are_minus_the_energy_gradient(volumetric, deviatoric):
         if edge:
             wp.launch(fem.tet_gradient_scatter_kernel, dim=T,
                       inputs=[state.particle_q, state.particle_q_lo, model.tet_indices,
-                              model.tet_dm_inv, solver._tet_edges, solver._edge_weight, 0],
+                              model.tet_dm_inv, solver.forces.tet_edges,
+                              solver.forces.edge_weight, 0],
                       outputs=[edge_F, volume])
             wp.launch(fem.edge_energy_kernel, dim=D,
-                      inputs=[edge_F, solver._edge_volume, model.c10, model.c20, model.c30],
+                      inputs=[edge_F, solver.forces.edge_volume, model.c10, model.c20,
+                              model.c30],
                       outputs=[e_edge])
         if nodal:
             wp.launch(fem.tet_volume_scatter_kernel, dim=T,
@@ -353,27 +356,36 @@ def test_undamped_energy_error_is_bounded_and_shrinks_with_dt():
     assert e2 < e1 / 2.5
 
 
-def test_advance_ends_exactly_and_matches_manual_steps():
+def test_frame_ends_exactly_and_matches_manual_steps():
+    # The stepping loop (warpfinger.fem.solvers.stepping) takes a frame in equal substeps,
+    # the fewest below the stable-step estimate at its start, loads set at each midpoint.
     scene, mesh, model, solver = box(20, 5, 5, 2.5, 2)
     control = model.control()
     dt = solver.stable_dt(model.state())
-    duration = 10.5 * dt  # ten full steps and a half step
+    duration = 10.5 * dt  # ten and a half estimated steps: 11 substeps of duration / 11
 
     def ramp(t, c):
         c.set_point_force([0.0, 0.0, -1e-3 * t / duration])
 
     model.set_point_load(np.flatnonzero(model.rest_positions_np[:, 0] > 0.0199))
-    a, b = model.state(), model.state()
-    a, b, t, n = solver.advance(a, b, control, duration, on_step=ramp)
-    # Reference: 11 steps, the last one shortened so that t = duration exactly
-    # (the dt estimate is refreshed only every 100 steps, so all full steps use dt).
-    assert n == 11 and t == pytest.approx(duration, rel=1e-12)
-    c, d, t = model.state(), model.state(), 0.0
+    stepper = Stepper(solver, control, on_load=ramp)
+    a, b = stepper.frame(model.state(), model.state(), duration)
+    # Reference: n = ceil(10.5) = 11 steps of h = duration / 11 < dt, and t = duration
+    # exactly at the end (the estimate is refreshed after 10 steps; this small load does
+    # not lower it below h, so the plan holds).
+    assert stepper.step == 11 and stepper.time == duration and stepper.replans == 0
+    assert stepper.dt_min == stepper.dt_max == duration / 11
+    c, d, t, h = model.state(), model.state(), 0.0, duration / 11
     for _ in range(11):
-        ramp(t, control)
-        solver.step(c, d, control, min(dt, duration - t))
-        c, d, t = d, c, t + min(dt, duration - t)
+        ramp(t + 0.5 * h, control)
+        solver.step(c, d, control, h)
+        c, d, t = d, c, t + h
     assert np.array_equal(a.particle_q.numpy(), c.particle_q.numpy())
+    # advance() is the same loop, one frame.
+    e, f, t_end, n = solver.advance(model.state(), model.state(), control, duration,
+                                    on_step=ramp)
+    assert n == 11 and t_end == duration
+    assert np.array_equal(e.particle_q.numpy(), c.particle_q.numpy())
 
 
 def test_clamped_nodes_never_move():
@@ -381,7 +393,7 @@ def test_clamped_nodes_never_move():
     model = build_model(scene, build_mesh(scene, max_size=6e-3))
     solver = SolverExplicit(model, scene.solver)
     a, b, control = model.state(), model.state(), model.control()
-    control.set_pressure(19e3)   # at once: the walls stretch fast, dt follows (advance)
+    control.set_pressure(19e3)   # at once: the walls stretch fast, dt follows (stepping)
     a, b, _, steps = solver.advance(a, b, control, 1e-3)
     assert steps > 100
     fixed = model.fixed_mask_np == DOF_ALL
@@ -392,15 +404,16 @@ def test_clamped_nodes_never_move():
     assert np.max(np.abs(a.positions() - model.rest_positions_np)) > 1e-4  # the rest moved
 
 
-def test_advance_refreshes_the_step_faster_while_a_sudden_load_deforms_the_body():
+def test_frame_refreshes_the_step_faster_while_a_sudden_load_deforms_the_body():
     scene = load_scene("pneunet")
     model = build_model(scene, build_mesh(scene, max_size=6e-3))
 
     def shock(solver):
         a, b, control = model.state(), model.state(), model.control()
         control.set_pressure(19e3)   # at once, from rest
-        a, b, _, steps = solver.advance(a, b, control, 2e-3)
-        return a, steps
+        stepper = Stepper(solver, control)
+        a, b = stepper.frame(a, b, 2e-3)   # one frame: planned at rest
+        return a, stepper
 
     # The stable-step estimate of the coarse finger falls 7 % in the first 10 steps of this
     # load and about 3 times within 100: refreshed only every 100 steps, the step taken
@@ -410,11 +423,13 @@ def test_advance_refreshes_the_step_faster_while_a_sudden_load_deforms_the_body(
     with pytest.raises(SimulationError, match="non-finite|inverted|speed"):
         shock(fixed)
     # ... while the adaptive interval (halved while the estimate falls by more than 5 %
-    # per interval, from 10 steps at the start) keeps it below the limit.
+    # per interval, from 10 steps at the start), re-planning the rest of the frame below
+    # each lower estimate, keeps it below the limit.
     adaptive = SolverExplicit(model, scene.solver)
-    a, steps = shock(adaptive)
-    assert np.isfinite(a.positions()).all() and steps > 200
-    assert adaptive._refresh_interval >= adaptive.dt_refresh_min_steps
+    a, stepper = shock(adaptive)
+    assert np.isfinite(a.positions()).all() and stepper.step > 200
+    assert stepper.replans > 0 and stepper.dt_min < stepper.dt_max / 2
+    assert adaptive.dt_refresh_min_steps <= stepper.interval <= adaptive.dt_refresh_steps
 
 
 def test_same_scene_twice_gives_bit_identical_positions():
@@ -523,7 +538,7 @@ def test_point_load_acts_at_the_material_point():
 
 # --- The slender cantilever against beam theory -----------------------------------------
 #
-# Reference (GEOMETRY.md, "A verification beam"): L = 106 mm free, W = 10 mm, H = 5 mm,
+# Reference (docs/geometry.md, "A verification beam"): L = 106 mm free, W = 10 mm, H = 5 mm,
 # q = rho g W H, E = 2 mu0 (1 + nu), I = W H^3 / 12, G = mu0, kappa = 5/6:
 #     delta_EB = q L^4 / (8 E I),   delta_T = delta_EB + q L^2 / (2 kappa G W H)
 # (shear adds 0.27 % here). Tip deflection = mean z-displacement of the end face x = 118 mm.

@@ -16,6 +16,7 @@ from warpfinger.fem.model import build_model
 from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
 from warpfinger.fem.solvers.explicit import SimulationError, SolverExplicit
+from warpfinger.fem.solvers.stepping import Stepper
 from warpfinger.fem.solvers.xpbd import SolverXPBD, greedy_colours
 
 wp.init()
@@ -237,7 +238,7 @@ def test_cantilever_tip_matches_explicit(cantilever):
     tip = tip_deflection(SolverXPBD(model, Config(iterations=2)), scene, mesh, model)
     # The same discrete energy; XPBD's fixed point is O(h^2) off its equilibrium
     # (test_uniaxial_stretch...), 0.3 % at the relaxation's substep on a finer beam
-    # (tools/validate_xpbd.py); 3 % is the brief's bound.
+    # (tools/validate_xpbd.py); 3 % is the accuracy asked of XPBD against the explicit run.
     assert ref < 0.0 and abs(tip / ref - 1.0) <= 0.03
 
 
@@ -301,14 +302,13 @@ def test_finger_at_the_end_of_a_hold_with_contact_converges_to_explicit():
     frames = 40  # 0.4 s at 100 Hz: the ramp and the hold
 
     def hold_end(solver):
+        # The stepping loop of ``warpfinger simulate``, frame by frame at 100 Hz.
         a, b, control = model.state(), model.state(), model.control()
         a.assign(settled)
-        t, step = 0.0, 0
+        stepper = Stepper(solver, control,
+                          on_load=lambda time, c: c.set_pressure(float(schedule.value(time))))
         for k in range(1, frames + 1):
-            a, b, t, step = solver.advance(
-                a, b, control, k / 100 - t, time=t, step=step,
-                on_step=lambda time, c: c.set_pressure(float(schedule.value(time))))
-            t = k / 100
+            a, b = stepper.frame(a, b, k / 100)
         return probes.read(a.positions())[0] - tip0
 
     ref = hold_end(explicit)
@@ -319,8 +319,8 @@ def test_finger_at_the_end_of_a_hold_with_contact_converges_to_explicit():
         errors.append(float(np.linalg.norm(hold_end(xpbd) - ref) / np.linalg.norm(ref)))
     assert np.linalg.norm(ref) > 0.03  # a large bend [m]: the tip moves about 38 mm
     # Measured 4.03 % and 0.85 %: the fixed point's O(h^2) offset falls 4 times per halving
-    # of the substep; at least 2 (first order, the dynamic path's share) is asked, and the
-    # brief's 3 % at the finer one.
+    # of the substep; at least 2 (first order, the dynamic path's share) is asked, and
+    # 3 % at the finer one.
     assert errors[1] <= errors[0] / 2.0
     assert errors[1] <= 0.03
 
@@ -408,7 +408,7 @@ def test_two_blocks_pressed_by_a_known_force():
     # Momentum balance of block B over one more step: the elastic constraints are
     # internal (their gradients sum to zero), so at rest B's contact impulses carry F.
     solver.step(a, b, control, dt, damping=2000.0)
-    lam = solver._lam_contact.numpy().astype(np.float64)
+    lam = solver.constraints[0].lam.numpy().astype(np.float64)
     assert np.all(lam >= 0.0)  # contact only pushes
     impulse_b = np.sum(model.node_mass_np[n_a:, None] * (b.velocities()[n_a:]
                                                          - a.velocities()[n_a:]), axis=0)

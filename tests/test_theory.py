@@ -2,7 +2,7 @@
 
 References: the clamped-beam solutions of warpfinger.sensing.theory (w = F s^2 (3a - s) / (6 EI)
 for a point load at a, q (s^4 - 4 L s^3 + 6 L^2 s^2) / (24 EI) for a uniform load), and
-w(L_f) = integral_0^L_f (L_f - s) kappa(s) ds (PAPER.md).
+w(L_f) = integral_0^L_f (L_f - s) kappa(s) ds (docs/paper.md).
 """
 
 import importlib.util
@@ -101,7 +101,7 @@ def _order(root):
 
 
 def test_convergence_orders_of_the_root_rules():
-    # PAPER.md: trapezoid weights converge as O(h^2); dropping the root term is O(h).
+    # docs/paper.md: trapezoid weights converge as O(h^2); dropping the root term is O(h).
     assert _order("measured") == pytest.approx(2.0, abs=0.1)
     assert _order("extrapolate") == pytest.approx(2.0, abs=0.1)
     assert _order("drop") == pytest.approx(1.0, abs=0.1)

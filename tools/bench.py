@@ -62,7 +62,8 @@ def machine() -> dict:
 
 
 class WarpExplicit:
-    """SolverExplicit.step with pressure, clamp and gravity (dt refreshed as advance does)."""
+    """SolverExplicit.step with pressure, clamp and gravity (dt refreshed every 100 steps,
+    the longest interval of the stepping loop)."""
 
     def __init__(self, scene, mesh, *, contact: bool = False, legacy: bool = False,
                  deviatoric: str | None = None):
@@ -296,7 +297,8 @@ def _study_child(duration: float, queue) -> None:
     from warpfinger.run.cases import plan_cases
     from warpfinger.geometry.mesher import build_mesh
     from warpfinger.scene import load_scene
-    from warpfinger.run.simulate import CaseRunner, _case_results, write_case
+    from warpfinger.run.runs import write_case
+    from warpfinger.run.simulate import CaseRunner, _case_results
 
     wp.config.quiet = True
     scene = load_scene("pneunet", [])

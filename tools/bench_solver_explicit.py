@@ -21,6 +21,7 @@ from warpfinger.geometry.mesher import build_mesh
 from warpfinger.fem.model import build_model
 from warpfinger.scene import load_scene
 from warpfinger.fem.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.stepping import Stepper
 
 
 def warmed_up(overrides, device: str, max_size_mm: float | None, pressure: float):
@@ -46,17 +47,16 @@ def bench(volumetric: str, deviatoric: str, device: str, steps: int,
     model, solver, a, b, control, dt = warmed_up(
         [f'solver.volumetric="{volumetric}"', f'solver.deviatoric="{deviatoric}"'],
         device, max_size_mm, 10e3)
+    # One frame of ``steps`` estimated steps through the stepping loop of ``simulate``: the
+    # estimate refreshed within it, the rest re-planned where it falls (a sudden load).
+    stepper = Stepper(solver, control)
     start = time.perf_counter()
-    for n in range(steps):
-        if n % solver.dt_refresh_steps == 0:  # as SolverExplicit.advance does
-            dt = solver.stable_dt(a)
-        solver.step(a, b, control, dt)
-        a, b = b, a
+    a, b = stepper.frame(a, b, steps * dt)
     wp.synchronize_device(device)
     elapsed = time.perf_counter() - start
-    solver.check(a, steps, steps * dt)
-    return {"tets": model.tet_count, "ms": elapsed / steps * 1e3,
-            "rate": model.tet_count * steps / elapsed, "dt": dt}
+    n = stepper.step
+    return {"tets": model.tet_count, "ms": elapsed / n * 1e3,
+            "rate": model.tet_count * n / elapsed, "dt": stepper.dt_min}
 
 
 def kernels(device: str, steps: int, max_size_mm: float | None) -> None:

@@ -31,6 +31,7 @@ from warpfinger.fem.model import build_model
 from warpfinger.sensing.probes import make_probes
 from warpfinger.scene import load_scene
 from warpfinger.fem.solvers.explicit import SolverExplicit
+from warpfinger.fem.solvers.stepping import Stepper
 from warpfinger.fem.solvers.xpbd import SolverXPBD
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,17 +74,15 @@ def run(solver, model, probes, settled, schedule, frames, rate, substeps=None):
     def on_step(t, c):
         c.set_pressure(float(schedule.value(t)))
 
-    tips, t, step = [np.zeros(3)], 0.0, 0
+    tips = [np.zeros(3)]
+    stepper = Stepper(solver, control, on_load=on_step)   # the loop of ``simulate``
     wp.synchronize_device(model.device)
     start = time.perf_counter()
     for frame in range(1, frames + 1):
-        kw = {} if substeps is None else {"substeps": substeps or None}
-        a, b, t, step = solver.advance(a, b, control, frame / rate - t, time=t, step=step,
-                                       on_step=on_step, **kw)
-        t = frame / rate
+        a, b = stepper.frame(a, b, frame / rate, substeps=substeps or None)
         tips.append(probes.read(a.positions())[0] - tip0)
     wp.synchronize_device(model.device)
-    return np.array(tips), time.perf_counter() - start, step
+    return np.array(tips), time.perf_counter() - start, stepper.step
 
 
 def main(argv=None) -> int:

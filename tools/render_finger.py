@@ -53,8 +53,7 @@ def render(case, out: Path, *, frame: int | None = None, elev: float = 18.0,
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
     from warpfinger.errors import WarpfingerError
-    from warpfinger.export.frames import publish_file
-    from warpfinger.geometry.mesh import atomic_path
+    from warpfinger.run.atomic import atomic_write
 
     n = len(case.time)
     frame = peak_frame(case) if frame is None else frame
@@ -98,12 +97,10 @@ def render(case, out: Path, *, frame: int | None = None, elev: float = 18.0,
     fig.colorbar(sm, ax=ax, shrink=0.6, pad=0.1, label="displacement from settled [mm]")
     ax.legend(loc="upper right", fontsize=8)
     out = Path(out)
-    tmp = atomic_path(out)
     try:
-        fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
-        publish_file(tmp, out)
+        with atomic_write(out) as tmp:
+            fig.savefig(tmp, dpi=dpi, bbox_inches="tight", format="png")
     finally:
-        tmp.unlink(missing_ok=True)
         plt.close(fig)
     return out
 

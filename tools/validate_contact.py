@@ -184,7 +184,8 @@ def case_19kpa(h_mm: float, layers: int, out_dir: Path | None = None) -> tuple[d
     the case file is written there too (``p19kPa.npz``, docs/run-format.md).
     """
     from warpfinger.run.cases import plan_cases
-    from warpfinger.run.simulate import CaseRunner, case_summary, write_case
+    from warpfinger.run.runs import write_case
+    from warpfinger.run.simulate import CaseRunner, case_summary
 
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}"])
     start = time.perf_counter()

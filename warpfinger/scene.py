@@ -18,6 +18,7 @@ import tomllib
 from typing import Any
 
 from warpfinger.errors import SceneError
+from warpfinger.fem.solvers.registry import EQUILIBRIA, SOLVERS
 
 VACUUM_KPA = -101.325
 """The lowest gauge pressure there is: absolute vacuum [kPa]."""
@@ -166,7 +167,7 @@ KPA = 1e3
 
 @dataclass(frozen=True, kw_only=True)
 class PneuNetGeometry:
-    """The PneuNet finger of GEOMETRY.md. All lengths [m]."""
+    """The PneuNet finger of docs/geometry.md. All lengths [m]."""
 
     kind: str = _key("kind", str)
     length: float = _key("length_mm", scale=MM, rule=POSITIVE, doc="L")
@@ -425,7 +426,8 @@ class SensorsConfig:
 
 @dataclass(frozen=True, kw_only=True)
 class SolverConfig:
-    kind: str = _key("kind", str, rule=choice("explicit", "xpbd"))
+    kind: str = _key("kind", str, rule=choice(*SOLVERS))
+    """Time-stepping solver, a name of ``warpfinger.fem.solvers.registry.SOLVERS``."""
     device: str = _key("device", str, default="cpu")
     """Warp device: ``cpu`` or ``cuda:N``."""
     volumetric: str = _key("volumetric", str, rule=choice("nodal", "element"), default="nodal")
@@ -444,12 +446,17 @@ class SolverConfig:
     """Mass-proportional damping rate alpha [1/s] (force -alpha m v)."""
     quasi_static: bool = _key("quasi_static", bool, default=False)
     """Relax to equilibrium at each output frame instead of integrating inertia."""
-    equilibrium: str = _key("equilibrium", str, rule=choice("auto", "newton", "relax"),
+    equilibrium: str = _key("equilibrium", str, rule=choice("auto", *EQUILIBRIA),
                             default="auto")
     """Method of the settle and quasi-static solves: ``newton`` (``SolverStatic``, exact
     tangent, sparse LU), ``relax`` (the solver's damped dynamic relaxation), ``auto``:
     newton for the explicit solver without substrates, else relax (XPBD's equilibrium is
     its own fixed point, and the substrate strip has no tangent)."""
+    linear: str = _key("linear", str, rule=choice("auto", "pardiso", "superlu"),
+                       default="auto")
+    """Sparse direct solver of the Newton systems (``warpfinger.fem.solvers.linear``):
+    ``pardiso`` (MKL PARDISO through pypardiso, x86-64), ``superlu`` (SciPy), ``auto``:
+    pardiso where pypardiso loads, else superlu."""
     xpbd_iterations: int = _key("xpbd_iterations", int, rule=AT_LEAST_ONE, default=2)
     """XPBD (``kind = "xpbd"``): Gauss-Seidel sweeps over all constraints per substep."""
     xpbd_substeps: int = _key("xpbd_substeps_per_frame", int, rule=NONNEG, default=0)

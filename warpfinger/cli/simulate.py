@@ -23,7 +23,9 @@ def register(sub) -> None:
                         "multi-step schedule")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of the random schedule (default: the scene's)")
-    p.add_argument("--solver", default=None, choices=("explicit", "xpbd"),
+    from warpfinger.fem.solvers.registry import SOLVERS
+
+    p.add_argument("--solver", default=None, choices=tuple(SOLVERS),
                    help="solver (default: the scene's [solver] kind)")
     p.add_argument("--quasi-static", action="store_true",
                    help="relax to equilibrium at every frame instead of integrating inertia")
@@ -37,7 +39,10 @@ def register(sub) -> None:
     p.add_argument("--max-size-mm", type=float, default=None, metavar="H",
                    help="mesh grid spacing [mm] (default: the scene's)")
     p.add_argument("--out", default=None, metavar="DIR",
-                   help="run directory (default: runs/<scene>)")
+                   help="run directory (default: runs/<scene>); its finished cases of the same "
+                        "scene and mesh are kept and skipped, so an interrupted run resumes")
+    p.add_argument("--force", action="store_true",
+                   help="simulate every case again, also those the run directory holds finished")
     from warpfinger.cli.export import add_output_args
 
     add_output_args(p)
@@ -89,12 +94,13 @@ def cmd_simulate(args) -> int:
         summary = simulate(scene, cases, out, device=device,
                            quasi_static=True if args.quasi_static else None,
                            duration=args.duration_s, exporters=exporters, jobs=args.jobs,
-                           command=args.command_line)
+                           command=args.command_line, force=args.force)
         written = exporters.close()
     for name, case in summary["cases"].items():
         final = case["final_tip_displacement_mm"]
-        print(f"{name}: {case['frames']} frames, {case['steps']} steps, "
-              f"{case['wall_s']:.1f} s wall; final tip displacement "
+        done = (f"{case['steps']} steps, {case['wall_s']:.1f} s wall"
+                if "steps" in case and "wall_s" in case else "finished earlier")
+        print(f"{name}: {case['frames']} frames, {done}; final tip displacement "
               f"x {final[0]:+.2f} mm, z {final[2]:+.2f} mm")
     print(f"wrote {out}")
     for path in written:

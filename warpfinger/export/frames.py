@@ -15,7 +15,6 @@ seconds, pressures pascals; importing this module loads numpy only.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import os
 import re
 from typing import Iterator
 
@@ -45,7 +44,7 @@ class CaseInfo:
         settled_bottom_line: Their settled positions [m], shape (M, 3).
         settled_tip: Settled tip position [m], shape (3,).
         site_x: Rest x of the sensor candidate sites on the bottom centre line [m], (S,).
-        site_numbers: Their numbers i of GEOMETRY.md (1-based), (S,); default 1..S.
+        site_numbers: Their numbers i of docs/geometry.md (1-based), (S,); default 1..S.
         sensor_length: Length of a bend sensor centred on its site [m].
         cavity_count: Number of pressurised cavities.
         scene_toml: The resolved scene, saved with the outputs.
@@ -152,17 +151,6 @@ def safe_name(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_-]", "_", name) or "case"
 
 
-def publish_file(tmp, path) -> None:
-    """Rename the finished temporary file ``tmp`` onto ``path``, with the umask's permissions.
-
-    (``tempfile.mkstemp`` creates files readable by their owner only.)
-    """
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-    os.replace(tmp, path)
-
-
 def check_stride(stride) -> int:
     """The frame stride as an int >= 1, or one clear :class:`ExportError`."""
     if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
@@ -203,16 +191,18 @@ def scene_of(scene_toml: str, where: str = "case"):
 def sensor_sites(scene, length: float) -> tuple[np.ndarray, np.ndarray]:
     """(site numbers i, rest x [m]) of the scene's sensor candidates on the bottom line.
 
-    x_i = k + i (L - k) / (N + 1) (GEOMETRY.md, :func:`warpfinger.sensing.sensors.candidate_sites`)
-    with k the clamp length (or the geometry's fixed length), L = ``length``, and the
-    scene's ``[sensors] candidate_count`` and ``near_tip``; without a scene, the default 24.
+    x_i = k + i (L - k) / (N + 1) (docs/geometry.md,
+    :func:`warpfinger.sensing.sensors.candidate_sites`) with k the clamp length
+    (:func:`warpfinger.geometry.frame.clamp_length`), L = ``length``, and the scene's
+    ``[sensors] candidate_count`` and ``near_tip``; without a scene, the default 24.
     """
+    from warpfinger.geometry.frame import clamp_length
     from warpfinger.sensing.sensors import candidate_sites
 
     count, near_tip, k = 24, False, 0.0
     if scene is not None:
         count, near_tip = scene.sensors.candidate_count, scene.sensors.near_tip
-        k = scene.clamp.length or getattr(scene.geometry, "fixed_length", 0.0) or 0.0
+        k = clamp_length(scene)
     return candidate_sites(length, k, count, near_tip)
 
 

@@ -12,12 +12,18 @@ One recording holds every case of a run, one entity subtree per case, all on the
     /<case>/tip_path             LineStrips3D: the tip trajectory up to the frame
     /<case>/plots/pressure_kpa   Scalars, one series per cavity [kPa]
     /<case>/plots/tip_mm         Scalars x, y, z: tip displacement from settled [mm]
-    /<case>/plots/deflection_mm  Scalars, one per site: z displacement from settled [mm]
-    /<case>/plots/bend_deg       Scalars, one per site: bend over the sensor length [deg]
+    /<case>/plots/deflection_mm/sites   Scalars, one per candidate site: z displacement
+                                        from settled [mm]
+    /<case>/plots/deflection_mm/points  the same at the paper's points 2-5 (the sites on them)
+    /<case>/plots/bend_deg/sites        Scalars, one per site: bend over the sensor length [deg]
+    /<case>/plots/bend_deg/points       the same at the paper's points 2-5
     /<case>/plots/signals/<name> Scalars: extra series passed with a frame
 
-3D positions are metres (the finger frame, z up); plots use mm, kPa and degrees. A
-blueprint puts the 3D view (a tab per case) beside the plots.
+3D positions are metres (the finger frame, z up); plots use mm, kPa and degrees. The
+blueprint (:func:`run_blueprint`) gives each case a tab: its 3D view, with a camera
+framing the settled body and all it moved through, beside that case's plots, in which
+the paper's points 2-5 are shown and the other candidate sites listed but hidden (tip y
+too); a last tab compares the cases' pressure and tip.
 
 Files are written through a temporary sibling and renamed at :meth:`ExporterRerun.close`,
 so an interrupted export leaves no ``.rrd`` (rerun streams the data to that file as it
@@ -34,8 +40,10 @@ import numpy as np
 
 from warpfinger.export.frames import (CaseInfo, ExporterBase, ExportError, Frame, StrideFilter,
                                       colour_map,
-                                      publish_file, safe_name, sample_line, sensor_signals,
+                                      safe_name, sample_line, sensor_signals,
                                       surface_displacement)
+from warpfinger.run.atomic import atomic_path, publish_file
+from warpfinger.export.camera import CaseFrame, frame_eye
 
 TIMELINE = "sim_time"
 """The timeline of run recordings: seconds from the end of settling."""
@@ -43,6 +51,7 @@ SWEEP_TIMELINE = "sensor_count"
 """The (sequence) timeline of sweep recordings: the number of sensors."""
 DEFAULT_VIEWER_PORT = 9876
 PATH_EVERY_LIMIT = 500
+SENSOR_PLOTS = ("deflection_mm", "bend_deg")
 """Up to this many frames the tip path is re-logged every frame, then every 10th."""
 
 
@@ -79,8 +88,6 @@ class _Sinks:
                  blueprint):
         import rerun as rr
 
-        from warpfinger.geometry.mesh import atomic_path
-
         if spawn and connect:
             raise ExportError("--spawn and --connect: give at most one of them")
         if rrd_path is None and not spawn and not connect:
@@ -102,13 +109,17 @@ class _Sinks:
         if self.path is not None:  # last, so that a failure above leaves no temporary file
             self.tmp = atomic_path(self.path)
             sinks.append(rr.FileSink(str(self.tmp)))
-        self.rec.set_sinks(*sinks, default_blueprint=blueprint)
-        self.blueprint_sent = blueprint is not None
+        # A viewer gets the layout at once; a file only its final one, at close.
+        live = url is not None and blueprint is not None
+        self.rec.set_sinks(*sinks, default_blueprint=blueprint if live else None)
+        self.pending = None if live else blueprint
 
     def close(self, blueprint=None) -> Path | None:
-        """Flush every sink; move the file into place; raise if the viewer was lost."""
-        if blueprint is not None and not self.blueprint_sent:
-            self.rec.send_blueprint(blueprint)
+        """Send ``blueprint`` (or the one held back), flush every sink, move the file into
+        place; raise if the viewer was lost."""
+        blueprint = blueprint if blueprint is not None else self.pending
+        if blueprint is not None:
+            self.rec.send_blueprint(blueprint, make_active=True, make_default=True)
         failure = None
         try:
             self.rec.flush()
@@ -194,8 +205,9 @@ class ExporterRerun(ExporterBase):
         spawn: Start a rerun viewer and stream to it.
         connect: Stream to a running viewer at ``HOST:PORT`` or a ``rerun+http://`` URL.
         frame_stride: Keep every n-th frame passed to :meth:`add_frame` (n >= 1).
-        case_names: The cases to come, if known: the blueprint (a 3D tab per case, plots
-            of all of them) is then written first; otherwise it is sent at :meth:`close`.
+        case_names: The cases to come, if known: a live viewer then gets the layout (a tab
+            per case) at once. The final blueprint, with each case's camera framing its
+            body, is sent at :meth:`close`.
         application_id: The rerun application id.
 
     Raises:
@@ -211,6 +223,7 @@ class ExporterRerun(ExporterBase):
         self._sinks = _Sinks(application_id, rrd_path, spawn, connect, blueprint)
         self.rec = self._sinks.rec
         self._case: _CaseLog | None = None
+        self.frames: dict[str, CaseFrame] = {}
         self.path: Path | None = None
 
     def begin(self, info: CaseInfo) -> None:
@@ -234,6 +247,8 @@ class ExporterRerun(ExporterBase):
         """Finish the open case (logs its whole tip path)."""
         if self._case is not None:
             self._case.finish()
+            if self._case.frame is not None:
+                self.frames[self._case.name] = self._case.frame
         self._case = None
 
     def close(self) -> Path | None:
@@ -242,7 +257,7 @@ class ExporterRerun(ExporterBase):
         if self._sinks is None:
             return self.path
         sinks, self._sinks = self._sinks, None
-        self.path = sinks.close(run_blueprint(self.case_names))
+        self.path = sinks.close(run_blueprint(self.case_names, self.frames))
         return self.path
 
     def abort(self) -> None:
@@ -259,20 +274,29 @@ class _CaseLog:
     def __init__(self, rec, info: CaseInfo, name: str):
         import rerun as rr
 
-        self.rec, self.info, self.root = rec, info, f"/{name}"
+        self.rec, self.info, self.root, self.name = rec, info, f"/{name}", name
         self.frames, self.tips, self.styled = 0, [], set()
         self.settled = (None if info.settled_surface is None
                         else np.asarray(info.settled_surface, np.float64))
+        self.frame: CaseFrame | None = None
         plots = f"{self.root}/plots"
-        # Plots show every case together, so each series name starts with its case.
+        # Series names start with the case (the comparison tab overlays cases). The
+        # paper's points 2-5 get their own entity; the blueprint hides the candidate sites.
+        point = np.asarray(paper_point_of_site(info))
+        self.points = np.flatnonzero(point)
         sites = [f"{name} {n} ({x * 1e3:.1f} mm)"
                  for n, x in zip(info.site_labels, info.site_x)]
+        points = [f"{name} point {point[i]} ({info.site_x[i] * 1e3:.1f} mm)"
+                  for i in self.points]
         rec.log(f"{plots}/pressure_kpa", rr.SeriesLines(
             names=[f"{name} cavity {c}" for c in range(info.cavity_count)]), static=True)
-        rec.log(f"{plots}/tip_mm", rr.SeriesLines(names=[f"{name} {a}" for a in "xyz"]),
+        rec.log(f"{plots}/tip_mm", rr.SeriesLines(names=[f"{name} {a}" for a in "xyz"],
+                                                  visible_series=[True, False, True]),
                 static=True)
-        rec.log(f"{plots}/deflection_mm", rr.SeriesLines(names=sites), static=True)
-        rec.log(f"{plots}/bend_deg", rr.SeriesLines(names=sites), static=True)
+        for leaf in ("deflection_mm", "bend_deg"):
+            rec.log(f"{plots}/{leaf}/sites", rr.SeriesLines(names=sites), static=True)
+            if points:
+                rec.log(f"{plots}/{leaf}/points", rr.SeriesLines(names=points), static=True)
 
     def add(self, frame: Frame) -> None:
         import rerun as rr
@@ -285,6 +309,10 @@ class _CaseLog:
                               f"the topology {np.shape(info.surface_rest)}")
         if self.settled is None:
             self.settled = pts.astype(np.float64)
+        if self.frame is None:
+            self.frame = CaseFrame.of(self.settled)
+        self.frame.include(pts)
+        self.frame.include(np.asarray(frame.tip, np.float64)[None, :])
         disp = surface_displacement(frame, self.settled)
         rgb = (colour_map(disp, info.colour_scale()) * 255.0).astype(np.uint8)
         if self.frames == 0:
@@ -330,8 +358,11 @@ class _CaseLog:
         rec.log(f"{plots}/pressure_kpa", rr.Scalars(np.asarray(frame.pressure, np.float64) / 1e3))
         rec.log(f"{plots}/tip_mm", rr.Scalars((tip - info.settled_tip) * 1e3))
         signals = sensor_signals(info, frame)
-        rec.log(f"{plots}/deflection_mm", rr.Scalars(signals["deflection"] * 1e3))
-        rec.log(f"{plots}/bend_deg", rr.Scalars(np.degrees(signals["bend"])))
+        for leaf, values in (("deflection_mm", signals["deflection"] * 1e3),
+                             ("bend_deg", np.degrees(signals["bend"]))):
+            rec.log(f"{plots}/{leaf}/sites", rr.Scalars(values))
+            if self.points.size:
+                rec.log(f"{plots}/{leaf}/points", rr.Scalars(values[self.points]))
         for name, value in (frame.signals or {}).items():
             rec.log(f"{plots}/signals/{safe_name(name)}",
                     rr.Scalars(np.atleast_1d(np.asarray(value, np.float64))))
@@ -349,28 +380,79 @@ class _CaseLog:
             self._log_path()
 
 
-def run_blueprint(case_names: Sequence[str]):
-    """The layout of a run recording: 3D (a tab per case) beside the plots of all cases."""
+# --- Layout and cameras --------------------------------------------------------------------
+
+EYE_FOV_Y_DEG = 55.0
+"""Vertical field of view of rerun's 3D eye [deg] (the viewer's default, `Eye::DEFAULT_FOV_Y`)."""
+EYE_MIN_ASPECT = 1.0
+"""Narrowest width / height of a 3D panel the camera is framed for (the case tab's 3D
+panel is about 1.1 in a 16:9 window)."""
+def _eye_controls(frame: CaseFrame | None):
+    import rerun.blueprint as rrb
+
+    if frame is None:
+        return None
+    position, target, up = frame_eye(frame, EYE_FOV_Y_DEG, EYE_MIN_ASPECT)
+    return rrb.EyeControls3D(kind=rrb.Eye3DKind.Orbital, position=position.tolist(),
+                             look_target=target.tolist(), eye_up=up.tolist())
+
+
+def paper_point_of_site(info: CaseInfo) -> list[int]:
+    """For each candidate site, the paper's point (2-5) it sits on, or 0.
+
+    Sites are x_i = k + i (L - k) / (N + 1) (docs/method.md): two of them give the spacing
+    and k, and the paper's points are x_j = k + (j - 1) (L - k) / 5.
+    """
+    x = np.asarray(info.site_x, np.float64)
+    numbers = np.asarray(info.site_numbers if info.site_numbers is not None
+                         else np.arange(1, len(x) + 1), np.float64)
+    if len(x) < 2 or len(info.bottom_line_s) == 0:
+        return [0] * len(x)
+    step = (x[-1] - x[0]) / (numbers[-1] - numbers[0])
+    k = x[0] - numbers[0] * step
+    length = float(np.max(info.bottom_line_s))
+    paper = k + np.arange(1, 5) * (length - k) / 5.0
+    out = []
+    for xi in x:
+        hit = np.flatnonzero(np.abs(paper - xi) < 1e-6 * max(length, 1e-3))
+        out.append(int(hit[0]) + 2 if hit.size else 0)
+    return out
+
+
+def run_blueprint(case_names: Sequence[str], frames: Mapping[str, CaseFrame] | None = None):
+    """The layout of a run recording: a tab per case, its 3D view (camera framing the case's
+    body) beside that case's own plots, and a tab comparing the cases."""
     import rerun.blueprint as rrb
 
     if not case_names:
         return rrb.Blueprint(rrb.Spatial3DView(name="finger", origin="/"),
                              collapse_panels=False)
-    views3d = [rrb.Spatial3DView(name=c, origin=f"/{c}",
-                                 contents=["+ $origin/**", "- $origin/plots/**"])
-               for c in case_names]
+    frames = frames or {}
 
-    def plot(title, leaf):
-        return rrb.TimeSeriesView(name=title, origin="/",
-                                  contents=[f"+ /{c}/plots/{leaf}" for c in case_names])
+    def case_tab(c):
+        # The candidate sites stay in the view (listed in its entity tree), hidden.
+        plots = [rrb.TimeSeriesView(name=f"{c}: {title}", origin=f"/{c}/plots/{leaf}",
+                                    overrides={f"/{c}/plots/{leaf}/sites": rrb.EntityBehavior(
+                                        visible=False)} if leaf in SENSOR_PLOTS else None)
+                 for title, leaf in (("pressure [kPa]", "pressure_kpa"),
+                                     ("tip x, z [mm]", "tip_mm"),
+                                     ("deflection, points 2-5 [mm]", "deflection_mm"),
+                                     ("bend, points 2-5 [deg]", "bend_deg"))]
+        view = rrb.Spatial3DView(name=f"{c} 3D", origin=f"/{c}",
+                                 contents=["+ $origin/**", "- $origin/plots/**"],
+                                 eye_controls=_eye_controls(frames.get(c)))
+        return rrb.Horizontal(view, rrb.Vertical(*plots), column_shares=[3, 2], name=c)
 
-    return rrb.Blueprint(rrb.Horizontal(
-        rrb.Tabs(*views3d),
-        rrb.Vertical(plot("pressure [kPa]", "pressure_kpa"),
-                     plot("tip displacement [mm]", "tip_mm"),
-                     plot("sensor deflection [mm]", "deflection_mm"),
-                     plot("sensor bend [deg]", "bend_deg")),
-        column_shares=[3, 2]))
+    tabs = [case_tab(c) for c in case_names]
+    if len(case_names) > 1:
+        tabs.append(rrb.Vertical(*[
+            rrb.TimeSeriesView(name=f"every case: {title}", origin="/",
+                               contents=[f"+ /{c}/plots/{leaf}" for c in case_names])
+            for title, leaf in (("pressure [kPa]", "pressure_kpa"),
+                                ("tip x, z [mm]", "tip_mm"))], name="compare cases"))
+    return rrb.Blueprint(rrb.Tabs(*tabs), rrb.BlueprintPanel(state="collapsed"),
+                         rrb.SelectionPanel(state="collapsed"),
+                         rrb.TimePanel(state="collapsed"))
 
 
 def export_run_rerun(cases, rrd_path=None, *, spawn: bool = False, connect: str | None = None,
@@ -439,8 +521,9 @@ def log_sweep(rrd_path=None, *, sensor_counts, metrics: Mapping[str, Mapping[str
     labels = list(site_labels) if site_labels is not None else [
         f"S{i + 1}" for i in range(len(sites))]
     metric_names = sorted({m for per in metrics.values() for m in per})
+    body = surface_points_m if surface_points_m is not None else sites
     sinks = _Sinks(application_id, rrd_path, spawn, connect,
-                   sweep_blueprint(metric_names))
+                   sweep_blueprint(metric_names, CaseFrame.of(np.asarray(body, np.float64))))
     rec = sinks.rec
     try:
         if surface_points_m is not None:
@@ -549,12 +632,14 @@ def _palette(count: int) -> list[tuple[int, int, int]]:
     return [tuple(int(255 * c) for c in cmap(i % 10)[:3]) for i in range(count)]
 
 
-def sweep_blueprint(metric_names: Sequence[str]):
-    """The layout of a sweep recording: the finger with the sites beside one plot per metric."""
+def sweep_blueprint(metric_names: Sequence[str], frame: CaseFrame | None = None):
+    """The layout of a sweep recording: the finger with the sites (its camera framing
+    ``frame``) beside one plot per metric."""
     import rerun.blueprint as rrb
 
     plots = [rrb.TimeSeriesView(name=m, origin=f"/sweep/{safe_name(m)}") for m in metric_names]
-    finger = rrb.Spatial3DView(name="chosen sites", origin="/sweep/finger")
+    finger = rrb.Spatial3DView(name="chosen sites", origin="/sweep/finger",
+                               eye_controls=_eye_controls(frame))
     if not plots:
         return rrb.Blueprint(finger)
     return rrb.Blueprint(rrb.Horizontal(finger, rrb.Vertical(*plots), column_shares=[3, 2]))

@@ -16,6 +16,9 @@ frame, so ``timeCodesPerSecond`` is the output frame rate):
     /Finger/PaperPoints      Points: the paper's points 1-6
     /Finger/Tip              Points: the tip marker
     /Finger/TipPath          BasisCurves (linear): the whole tip trajectory
+    /Finger/main_cam         Camera framing the settled finger and all it moved through:
+                             usdview opens on a camera of this name (USD's primary camera
+                             name), Omniverse on the layer's ``cameraSettings:boundCamera``
 
 The stage is built in memory and written at :meth:`ExporterUSD.end` to a temporary
 sibling that is renamed onto the final name, so a file on disk is always complete. Until
@@ -32,15 +35,21 @@ from pathlib import Path
 
 import numpy as np
 
+from warpfinger.export.camera import CaseFrame, frame_eye
 from warpfinger.export.frames import (CaseInfo, ExporterBase, ExportError, Frame, StrideFilter,
-                                      colour_map,
-                                      publish_file, sample_line, surface_displacement)
+                                      colour_map, sample_line, surface_displacement)
 
 USD_FORMATS = ("usdc", "usda")
 SENSOR_WIDTH_M = 2.0e-3
 """Displayed diameter of sensor sites, paper points and the tip marker [m]."""
 PATH_WIDTH_M = 1.0e-3
 """Displayed width of the tip path [m]."""
+CAMERA_NAME = "main_cam"
+"""The camera prim's name: ``UsdUtils.GetPrimaryCameraName()``, the one usdview opens on."""
+CAMERA_FOCAL = 50.0
+CAMERA_APERTURE = (36.0, 24.0)
+"""Focal length and (horizontal, vertical) aperture, in tenths of a stage unit: only their
+ratios count, a 27 x 40 deg field (a 50 mm lens on 35 mm film)."""
 
 
 class ExporterUSD(ExporterBase):
@@ -122,6 +131,7 @@ class _CaseStage:
         self.info, self.rate = info, float(rate)
         self.frame_count, self.last_code = 0, 0.0
         self.tips: list[np.ndarray] = []
+        self.box = None
         self.settled = (None if info.settled_surface is None
                         else np.asarray(info.settled_surface, np.float64))
         stage = Usd.Stage.CreateInMemory(f"{info.file_stem}.{usd_format}")
@@ -202,6 +212,9 @@ class _CaseStage:
                               f"the topology {np.shape(info.surface_rest)}")
         if self.settled is None:
             self.settled = pts.astype(np.float64)
+        if self.box is None:
+            self.box = CaseFrame.of(self.settled)
+        self.box.include(pts)
         disp = surface_displacement(frame, self.settled)
         self.mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(pts), tc)
         self.mesh.GetExtentAttr().Set(_extent(pts), tc)
@@ -233,6 +246,34 @@ class _CaseStage:
         self.path.CreateCurveVertexCountsAttr(Vt.IntArray([len(path)]))
         self.path.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(path))
         self.path.CreateExtentAttr(_extent(path, pad=0.5 * PATH_WIDTH_M))
+        self.box.include(path)
+        _camera(self.stage, self.box)
+
+
+def _camera(stage, box: CaseFrame):
+    """``/Finger/main_cam``, framing ``box`` (:func:`~warpfinger.export.camera.frame_eye`),
+    bound as the stage's camera for usdview (by name) and Omniverse (layer data)."""
+    from pxr import Gf, UsdGeom
+
+    h, v = CAMERA_APERTURE
+    fov_y = 2.0 * np.degrees(np.arctan(v / 2.0 / CAMERA_FOCAL))
+    eye, target, up = frame_eye(box, fov_y, h / v)
+    cam = UsdGeom.Camera.Define(stage, f"/Finger/{CAMERA_NAME}")
+    cam.CreateProjectionAttr(UsdGeom.Tokens.perspective)
+    cam.CreateFocalLengthAttr(CAMERA_FOCAL)
+    cam.CreateHorizontalApertureAttr(h)
+    cam.CreateVerticalApertureAttr(v)
+    # Near and far planes around the box's depths along the view (the schema's default,
+    # 1 to 1e6 stage units, would clip a finger a metre away).
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    depth = (box.corners() - eye) @ forward
+    cam.CreateClippingRangeAttr(Gf.Vec2f(float(0.5 * depth.min()), float(2.0 * depth.max())))
+    view = Gf.Matrix4d().SetLookAt(Gf.Vec3d(*eye), Gf.Vec3d(*target), Gf.Vec3d(*up))
+    cam.AddTransformOp().Set(view.GetInverse())
+    layer = stage.GetRootLayer()
+    data = dict(layer.customLayerData)
+    data["cameraSettings"] = {"boundCamera": str(cam.GetPath())}
+    layer.customLayerData = data
 
 
 def _time_code(t: float, rate: float) -> float:
@@ -279,15 +320,11 @@ def _set_points(prim, pts: np.ndarray, tc) -> None:
 
 def _export_atomic(stage, path: Path) -> None:
     """Write the stage's root layer to ``path`` via a temporary sibling and a rename."""
-    from warpfinger.geometry.mesh import atomic_path
+    from warpfinger.run.atomic import atomic_write
 
-    tmp = atomic_path(path)
-    try:
+    with atomic_write(path) as tmp:
         if not stage.GetRootLayer().Export(str(tmp)):
             raise ExportError(f"cannot write USD file '{path}'")
-        publish_file(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def export_case_usd(case, out_dir, *, usd_format: str = "usdc", frame_stride: int = 1) -> Path:

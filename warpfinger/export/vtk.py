@@ -23,8 +23,7 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from warpfinger.export.frames import (CaseInfo, ExporterBase, ExportError, Frame, StrideFilter,
-                                      publish_file)
+from warpfinger.export.frames import CaseInfo, ExporterBase, ExportError, Frame, StrideFilter
 
 
 def rest_shape_inverse(rest_points: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -103,7 +102,7 @@ class ExporterVTK(ExporterBase):
         """Write one frame's ``.vtu`` and the ``.pvd`` listing it (if on the stride)."""
         import meshio
 
-        from warpfinger.geometry.mesh import atomic_path
+        from warpfinger.run.atomic import atomic_write
 
         info = self._info
         if info is None:
@@ -127,29 +126,20 @@ class ExporterVTK(ExporterBase):
             cell_data={k: [v] for k, v in cells.items()})
         name = f"{info.file_stem}_{len(self._entries):05d}.vtu"
         path = self.frame_dir / name
-        tmp = atomic_path(path)
-        try:
+        with atomic_write(path) as tmp:
             meshio.write(str(tmp), mesh, file_format="vtu")
-            publish_file(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
         self._entries.append((float(frame.time), f"{self.frame_dir.name}/{name}"))
         self._write_pvd()
 
     def _write_pvd(self) -> None:
-        from warpfinger.geometry.mesh import atomic_path
+        from warpfinger.run.atomic import write_text
 
         rows = "".join(f'    <DataSet timestep="{t!r}" group="" part="0" file={quoteattr(f)}/>\n'
                        for t, f in self._entries)
         text = ('<?xml version="1.0"?>\n'
                 '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">\n'
                 f"  <Collection>\n{rows}  </Collection>\n</VTKFile>\n")
-        tmp = atomic_path(self.pvd)
-        try:
-            tmp.write_text(text)
-            publish_file(tmp, self.pvd)
-        finally:
-            tmp.unlink(missing_ok=True)
+        write_text(self.pvd, text)
 
     def end(self) -> Path | None:
         """Finish the open case; return its ``.pvd`` (None if no case was open)."""

@@ -20,6 +20,7 @@ import numpy as np
 import warp as wp
 
 from warpfinger.errors import MeshError
+from warpfinger.fem.elements import ELEMENT_FAMILIES, ElementFamily
 
 DOF_X, DOF_Y, DOF_Z = 1, 2, 4
 """Bits of :attr:`Model.fixed_mask`; a clamped node has all three (7)."""
@@ -159,6 +160,8 @@ class Model:
     """Rest volumes [m^3], float64, (tet_count,)."""
     fixed_mask_np: np.ndarray = field(repr=False)
     """Host copy of :attr:`fixed_mask`."""
+    element: type[ElementFamily] = ELEMENT_FAMILIES[1]
+    """The element family of ``tet_indices`` (``warpfinger.fem.elements``; P1)."""
 
     @property
     def mu0(self) -> float:
@@ -291,7 +294,7 @@ def build_model(scene, mesh, device="cpu", load_points=None) -> Model:
         c10=float(mat.c10), c20=float(mat.c20), c30=float(mat.c30), bulk=float(mat.bulk),
         density=float(mat.density),
         rest_positions_np=points, node_mass_np=mass, tet_rest_volume_np=volume,
-        fixed_mask_np=mask)
+        fixed_mask_np=mask, element=ELEMENT_FAMILIES[1])
     if load_points is not None:
         model.set_point_load_at(load_points)
     return model

@@ -113,30 +113,54 @@ def yeoh_dev_pk1(F: np.ndarray, c10: float, c20: float, c30: float) -> np.ndarra
     return (2.0 * Jm * dW)[..., None, None] * G
 
 
-def elastic_forces(ref: ReferenceModel, x: np.ndarray) -> np.ndarray:
-    """Elastic node forces [N], shape (node_count, 3), at positions ``x`` [m] (n, 3)."""
-    xt = x[ref.tets]                                   # (E, 4, 3)
-    edges = xt[:, 1:] - xt[:, :1]                      # rows e1, e2, e3
-    Ds = np.swapaxes(edges, 1, 2)                      # columns e1, e2, e3
-    F = Ds @ ref.dm_inv
+def _scatter_tet_forces(ref: ReferenceModel, f123: np.ndarray) -> np.ndarray:
+    """Node forces (node_count, 3) of per-tet forces on nodes 1..3, f_0 = -(f_1 + f_2 + f_3)."""
+    f_all = np.concatenate([-f123.sum(axis=1, keepdims=True), f123], axis=1)
+    return _scatter(ref.tets.ravel(), f_all.reshape(-1, 3), ref.node_count)
+
+
+def volume_gradients(edges: np.ndarray) -> np.ndarray:
+    """dv_e/dx of nodes 1..3, (E, 3, 3): (e2 x e3, e3 x e1, e1 x e2) / 6, v_e = det Ds / 6."""
+    e1, e2, e3 = edges[:, 0], edges[:, 1], edges[:, 2]
+    return np.stack([np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)], axis=1) / 6.0
+
+
+def deviatoric_forces(ref: ReferenceModel, x: np.ndarray) -> np.ndarray:
+    """Deviatoric node forces -V0 P_dev Dm^-T [N], (node_count, 3), at ``x`` (n, 3)."""
+    edges = x[ref.tets][:, 1:] - x[ref.tets][:, :1]          # rows e1, e2, e3
+    F = np.swapaxes(edges, 1, 2) @ ref.dm_inv
     if ref.domains is not None:
         P = ref.domains.spread(yeoh_dev_pk1(ref.domains.average(F), ref.c10, ref.c20, ref.c30))
     else:
         P = yeoh_dev_pk1(F, ref.c10, ref.c20, ref.c30)
     H = (-ref.rest_volume)[:, None, None] * (P @ np.swapaxes(ref.dm_inv, 1, 2))
-    e1, e2, e3 = edges[:, 0], edges[:, 1], edges[:, 2]
-    grad_v = np.stack([np.cross(e2, e3), np.cross(e3, e1), np.cross(e1, e2)], axis=1) / 6.0
+    return _scatter_tet_forces(ref, np.swapaxes(H, 1, 2))
+
+
+def volumetric_pressure(ref: ReferenceModel, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(p_vol (E,) [Pa], dv_e/dx of nodes 1..3 (E, 3, 3)) at ``x``: p_vol = U'(det F)
+    (element scheme) or the mean of U'(v_a / V_a) over the tet's nodes (nodal)."""
+    edges = x[ref.tets][:, 1:] - x[ref.tets][:, :1]
+    grad_v = volume_gradients(edges)
     if ref.nodal:
-        v_e = np.einsum("ij,ij->i", e1, grad_v[:, 0]) / 4.0
+        v_e = np.einsum("ij,ij->i", edges[:, 0], grad_v[:, 0]) / 4.0
         v_a = np.bincount(ref.tets.ravel(), weights=np.repeat(v_e, 4),
                           minlength=ref.node_count)
         u_a = ref.bulk * (v_a / ref.node_rest_volume - 1.0)
-        p_vol = u_a[ref.tets].mean(axis=1)
-    else:
-        p_vol = ref.bulk * (np.linalg.det(F) - 1.0)
-    f123 = np.swapaxes(H, 1, 2) - p_vol[:, None, None] * grad_v   # (E, 3 nodes, 3)
-    f_all = np.concatenate([-f123.sum(axis=1, keepdims=True), f123], axis=1)
-    return _scatter(ref.tets.ravel(), f_all.reshape(-1, 3), ref.node_count)
+        return u_a[ref.tets].mean(axis=1), grad_v
+    F = np.swapaxes(edges, 1, 2) @ ref.dm_inv
+    return ref.bulk * (np.linalg.det(F) - 1.0), grad_v
+
+
+def volumetric_forces(ref: ReferenceModel, x: np.ndarray) -> np.ndarray:
+    """Volumetric node forces -p_vol dv_e/dx [N], (node_count, 3), at ``x`` (n, 3)."""
+    p_vol, grad_v = volumetric_pressure(ref, x)
+    return _scatter_tet_forces(ref, -p_vol[:, None, None] * grad_v)
+
+
+def elastic_forces(ref: ReferenceModel, x: np.ndarray) -> np.ndarray:
+    """Elastic node forces [N], shape (node_count, 3), at positions ``x`` [m] (n, 3)."""
+    return deviatoric_forces(ref, x) + volumetric_forces(ref, x)
 
 
 def pressure_forces(ref: ReferenceModel, x: np.ndarray, pressure) -> np.ndarray:

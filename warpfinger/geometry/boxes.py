@@ -1,11 +1,11 @@
-"""Solids built from axis-aligned boxes: the PneuNet finger of GEOMETRY.md and the plain beam.
+"""Solids built from axis-aligned boxes: the PneuNet finger of docs/geometry.md and the plain beam.
 
 Both solids are a bounding box minus a set of void boxes, so they are described exactly
 by a rectilinear grid whose planes include every box face. This module holds the
 construction (void boxes, grid breakpoints) and the closed-form volumes that the mesher
 must reproduce. All lengths are in metres.
 
-The PneuNet construction (GEOMETRY.md, "The solid"): from the box
+The PneuNet construction (docs/geometry.md, "The solid"): from the box
 ``[0, L] x [0, W] x [0, H]`` with ``H = h_b + B`` remove, for chambers ``i = 0 .. c-1``
 starting at ``x_i = k + i (n + d)`` with ``c = floor((b + d) / (n + d))``:
 

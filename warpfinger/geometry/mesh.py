@@ -15,15 +15,14 @@ them (``tets`` int32 ``(T, 4)``, ``points`` float64 ``(V, 3)``). Conventions:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import os
 from pathlib import Path
-import tempfile
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from warpfinger.errors import MeshError
+from warpfinger.run.atomic import atomic_write
 
 # Faces of a positively oriented tet (a, b, c, d), each wound with its normal outward.
 TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
@@ -269,25 +268,13 @@ class Locator:
         return np.einsum("...nik,ni->...nk", nodal[..., self.tets[elems], :], weights)
 
 
-def atomic_path(path: Path):
-    """A temporary sibling of ``path``; rename it onto ``path`` once fully written."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=path.suffix, dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes the file private; give it the usual mode
-    return Path(tmp)
-
-
 def save_mesh(mesh: TetMesh, path) -> Path:
     """Write ``mesh`` to ``.npz`` (warpfinger arrays) or ``.vtu`` (ParaView), atomically."""
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in (".npz", ".vtu"):
         raise MeshError(f"cannot write mesh to '{path}': the extension must be .npz or .vtu")
-    tmp = atomic_path(path)
-    try:
+    with atomic_write(path) as tmp:
         if suffix == ".npz":
             with open(tmp, "wb") as f:
                 np.savez_compressed(
@@ -299,9 +286,6 @@ def save_mesh(mesh: TetMesh, path) -> Path:
                     chamber_count=np.int32(mesh.chamber_count))
         else:
             _write_vtu(mesh, tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path
 
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass, field
-import json
 import math
 import os
 from pathlib import Path
@@ -23,39 +22,16 @@ import numpy as np
 
 from warpfinger.run.cases import CaseSpec
 from warpfinger.errors import WarpfingerError
-from warpfinger.geometry.mesh import atomic_path, cavity_volumes
+from warpfinger.geometry.mesh import cavity_volumes
 from warpfinger.sensing.probes import make_probes, tip_face_weights
 from warpfinger.run.progress import Progress
+from warpfinger.fem.solvers.equilibrium import Equilibrium, equilibrium_for  # noqa: F401
+from warpfinger.fem.solvers.stepping import Stepper
+from warpfinger.run.runs import write_case, write_summary
 
 RELAX_TOL = 1e-4
 """Equilibrium tolerance of the settle and quasi-static solves: largest free-node residual
 force over the largest nodal load (gravity, pressure or tip force)."""
-
-
-@dataclass
-class Equilibrium:
-    """Outcome of a settle or quasi-static solve, whichever method ran it."""
-
-    method: str
-    """``newton`` or ``relax``."""
-    steps: int
-    """Newton iterations, or relaxation steps."""
-    residual: float
-    """Largest free-node residual force over the reference force [-]."""
-    motion: float
-    """Relaxation only: the last window's motion bound [-] (0 for Newton)."""
-    converged: bool
-
-
-def _equilibrium_method(scene, substrate) -> str:
-    method = scene.solver.equilibrium
-    if method == "auto":
-        return "newton" if scene.solver.kind == "explicit" and substrate is None else "relax"
-    if method == "newton" and (scene.solver.kind != "explicit" or substrate is not None):
-        what = "the xpbd solver" if scene.solver.kind != "explicit" else "[substrate] strips"
-        raise WarpfingerError(f"solver.equilibrium = \"newton\" is not available with {what} "
-                              "(no tangent); use \"relax\" or \"auto\"")
-    return method
 
 
 @dataclass
@@ -78,7 +54,8 @@ class CaseRunner:
                  duration: float | None = None, stream=sys.stderr):
         from warpfinger.fem.contact import ContactPenalty
         from warpfinger.fem.model import build_model
-        from warpfinger.fem.solvers.explicit import SolverExplicit
+        from warpfinger.fem.solvers import solver_class
+        from warpfinger.fem.solvers.base import device_terms
         from warpfinger.fem.substrate import SubstrateStrip
 
         if quasi_static is not None and quasi_static != scene.solver.quasi_static:
@@ -98,22 +75,10 @@ class CaseRunner:
             self.model.set_point_load(nodes, weights)
         self.contact = ContactPenalty.from_config(self.model, scene.contact)
         self.substrate = SubstrateStrip.from_scene(self.model, scene)
-        if self.substrate is not None and scene.solver.kind != "explicit":
-            raise WarpfingerError(f"[substrate] enabled = true: the {scene.solver.kind} solver "
-                                  "has no substrate; use solver.kind = 'explicit'")
-        if scene.solver.kind == "xpbd":
-            from warpfinger.fem.solvers.xpbd import SolverXPBD
-
-            self.solver = SolverXPBD(self.model, scene.solver, contact=self.contact)
-        else:
-            self.solver = SolverExplicit(self.model, scene.solver, contact=self.contact,
-                                         substrate=self.substrate)
-        self.equilibrium = _equilibrium_method(scene, self.substrate)
-        self.static = None
-        if self.equilibrium == "newton":
-            from warpfinger.fem.solvers.static import SolverStatic
-
-            self.static = SolverStatic(self.model, scene.solver, contact=self.contact)
+        terms = device_terms(self.contact, self.substrate)
+        self.solver = solver_class(scene.solver.kind)(self.model, scene.solver, terms=terms)
+        self.equilibrium = equilibrium_for(scene.solver, self.solver, contact=self.contact)
+        self.static = getattr(self.equilibrium, "static", None)   # the Newton solver, if any
         self.node_mass = self.model.node_mass.numpy().astype(np.float64)
         self.gravity = np.asarray(scene.gravity.acceleration, dtype=np.float64)
         self.surface_ids, self.surface_faces = _surface_subset(mesh)
@@ -176,23 +141,7 @@ class CaseRunner:
         ``solver.equilibrium`` method (see :class:`warpfinger.scene.SolverConfig`);
         ``previous``: the loads ``state`` is in equilibrium under (Newton follows the load
         path from them)."""
-        if self.static is None:
-            r = self.solver.relax(state, control, tol=RELAX_TOL)
-            return Equilibrium("relax", int(r.steps), float(r.residual), float(r.motion),
-                               bool(r.converged))
-        from warpfinger.fem.solvers.static import NewtonFailure
-
-        try:
-            r = self.static.solve(state, control, tol=RELAX_TOL, previous=previous)
-        except NewtonFailure:
-            # Past a limit point of the load path (a chamber snapping through) there is no
-            # nearby equilibrium to continue to; damped dynamics finds the one beyond,
-            # starting from the last equilibrium Newton reached.
-            r = self.solver.relax(state, control, tol=RELAX_TOL)
-            return Equilibrium("newton+relax", int(r.steps), float(r.residual),
-                               float(r.motion), bool(r.converged))
-        return Equilibrium("newton", int(r.iterations), float(r.residual), 0.0,
-                           bool(r.converged))
+        return self.equilibrium.solve(state, control, tol=RELAX_TOL, previous=previous)
 
     # --- one case -----------------------------------------------------------------------
 
@@ -216,7 +165,8 @@ class CaseRunner:
                  "dt_max_s": 0.0, "relax_steps": 0}
         self._record(rec, a, control, 0.0, self._apply(control, spec, 0.0))
         bar = Progress(spec.name, duration, "s", stream=self.stream)
-        step, t = 0, 0.0
+        stepper = Stepper(solver, control, on_load=lambda t_, c: self._apply(c, spec, t_))
+        t = 0.0
         failure = None
         try:
             for frame in range(1, frame_count):
@@ -236,29 +186,17 @@ class CaseRunner:
                             f"quasi-static solve did not converge in {result.steps} steps "
                             f"(residual {result.residual:.3g}); hint: run it transient")
                     t = t_frame
-                    solver.check(a, step, t)
+                    solver.check(a, stepper.step, t)
                 else:
-                    if hasattr(solver, "frame_substeps"):  # XPBD: the documented choice
-                        n_sub = solver.frame_substeps(a, t_frame - t)
-                    else:
-                        n_sub = max(1, math.ceil((t_frame - t) / solver.stable_dt(a)))
-                    dt = (t_frame - t) / n_sub
-                    stats["dt_min_s"] = min(stats["dt_min_s"], dt)
-                    stats["dt_max_s"] = max(stats["dt_max_s"], dt)
-                    for _ in range(n_sub):
-                        self._apply(control, spec, t + 0.5 * dt)
-                        solver.step(a, b, control, dt)
-                        a, b = b, a
-                        step += 1
-                        t += dt
+                    a, b = stepper.frame(a, b, t_frame)
                     t = t_frame
                     value = self._apply(control, spec, t)
-                    solver.check(a, step, t)
                 self._record(rec, a, control, t, value)
                 bar.update(t, f"load {value:.4g}")
         except WarpfingerError as exc:
             failure = exc
-        stats["steps"] = step
+        stats.update(steps=stepper.step, dt_min_s=stepper.dt_min, dt_max_s=stepper.dt_max,
+                     substep_replans=stepper.replans, solver_settings=solver.summary_fields())
         stats["contact"] = self._contact_stats(a)
         stats["wall_s"] = bar.close("" if failure is None else "(failed)")
         stats["wall_s"] = time.perf_counter() - started
@@ -357,51 +295,35 @@ def _surface_face_cavity(mesh) -> np.ndarray:
     return out
 
 
-def write_case(out_dir: Path, arrays: dict, partial: bool = False) -> Path:
-    """Write a case's arrays to ``<case>.npz`` (``.partial.npz`` if it failed), atomically."""
-    name = str(arrays["case"]) + (".partial.npz" if partial else ".npz")
-    path = Path(out_dir) / name
-    for key, value in arrays.items():
-        if isinstance(value, np.ndarray) and value.dtype.kind == "f" and not np.all(
-                np.isfinite(value)) and key != "level_pa":
-            raise WarpfingerError(f"refusing to write {path}: {key} holds non-finite values")
-    tmp = atomic_path(path)
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+def _reused_cases(runner: CaseRunner, cases: list[CaseSpec], out_dir: Path, force: bool,
+                  stream) -> tuple[dict, list[CaseSpec]]:
+    """(summary entries of the finished cases ``out_dir`` already holds, cases to simulate).
 
+    The rule is :func:`warpfinger.run.runs.finished_cases`: finished case files of this
+    resolved scene and mesh are kept (``force``: those of ``cases`` are simulated again);
+    a file of another scene or mesh stops the run before anything is written. Each
+    skipped case is said on ``stream``, one line each.
+    """
+    from warpfinger.run.runs import expected_frames, finished_cases, load_summary
 
-def write_json(path: Path, data: dict) -> None:
-    tmp = atomic_path(path)
-    try:
-        tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(type(value).__name__)
-
-
-def _earlier_cases(out_dir: Path, mesh) -> dict:
-    """Cases already in ``out_dir/summary.json`` from a run on the same mesh (a second
-    ``simulate`` into one directory adds its cases to the first's)."""
-    from warpfinger.run.runs import load_summary
-
-    old = load_summary(out_dir)
-    if old.get("node_count") != mesh.node_count or old.get("tet_count") != mesh.tet_count:
-        return {}
-    return {name: dict(entry, command=old.get("command", ""))
-            for name, entry in old.get("cases", {}).items()}
+    rate = runner.scene.output.frame_rate
+    frames = {spec.name: expected_frames(spec.schedule.duration_s if runner.duration is None
+                                         else runner.duration, rate) for spec in cases}
+    found = finished_cases(out_dir, runner.scene.to_toml(), runner.mesh, frames)
+    old = load_summary(out_dir).get("cases", {}) if found else {}
+    planned = {spec.name for spec in cases}
+    entries, todo = {}, []
+    for name, done in found.items():
+        if not (force and name in planned):
+            entries[name] = done.entry(old.get(name))
+    for spec in cases:
+        if spec.name in entries:
+            if stream is not None:
+                print(f"{spec.name}: finished in {found[spec.name].path} (same scene and "
+                      "mesh), skipped; --force simulates it again", file=stream)
+        else:
+            todo.append(spec)
+    return entries, todo
 
 
 def _export_case(exporters, path: Path) -> None:
@@ -442,7 +364,7 @@ def case_summary(spec: CaseSpec, result: dict) -> dict:
 def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
              quasi_static: bool | None = None, duration: float | None = None,
              mesh=None, command: str = "", stream=sys.stderr, exporters=None,
-             jobs: int | None = 1) -> dict:
+             jobs: int | None = 1, force: bool = False) -> dict:
     """Simulate ``cases`` of ``scene`` and write ``out_dir/<case>.npz`` and ``summary.json``.
 
     Args:
@@ -453,29 +375,42 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
             The settled state is computed once here and handed to every worker, so each
             case's arrays are bit for bit those of ``jobs=1``; files, exports and the
             summary are still written in case order.
+        force: Simulate every case of ``cases`` again, also those ``out_dir`` holds
+            finished (by default those are skipped, see :func:`_reused_cases`).
 
     Returns:
-        The summary (also written to ``summary.json`` after every case).
+        The summary (also written to ``summary.json`` after every case): every finished
+        case of the folder, the skipped ones read back from their files.
 
     Raises:
         WarpfingerError: a case that blew up (after its good frames were written).
+        RunError: a case file of ``out_dir`` that is unreadable, or of another scene or
+            mesh (before anything is written).
     """
     import warp as wp
 
     from warpfinger import __version__
     from warpfinger.geometry.mesher import build_mesh
 
-    job_count = _job_count(jobs, len(cases))
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     mesh = build_mesh(scene) if mesh is None else mesh
     runner = CaseRunner(scene, mesh, device=device, quasi_static=quasi_static,
                         duration=duration, stream=stream)
+    planned = cases
+    earlier, cases = _reused_cases(runner, cases, out_dir, force, stream)
+    job_count = _job_count(jobs, len(cases))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if exporters is not None:   # the skipped cases, from their files, as if just run
+        to_run = {spec.name for spec in cases}
+        for spec in planned:
+            if spec.name not in to_run:
+                _export_case(exporters, out_dir / f"{spec.name}.npz")
     summary = {"scene": scene.name, "warpfinger_version": __version__,
                "warp_version": wp.config.version, "device": device,
                "solver": scene.solver.kind, "quasi_static": runner.quasi_static,
+               "linear_solver": None if runner.static is None else runner.static.linear.name,
                "command": command, "node_count": mesh.node_count, "tet_count": mesh.tet_count,
-               "cases": _earlier_cases(out_dir, mesh)}
+               "cases": earlier}
     for spec, result in _case_results(runner, cases, job_count, stream):
         summary["cases"][spec.name] = dict(case_summary(spec, result), command=command)
         if result["failure"] is None:
@@ -484,9 +419,11 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
                 _export_case(exporters, path)
         elif len(result["arrays"]["time_s"]):
             write_case(out_dir, result["arrays"], partial=True)
-        write_json(out_dir / "summary.json", summary)
+        write_summary(out_dir, summary)
         if result["failure"] is not None:
             raise result["failure"]
+    if not cases:   # every case was finished already: the summary still lists them all
+        write_summary(out_dir, summary)
     return summary
 
 

@@ -1,7 +1,8 @@
 """Material points read every frame: the tip, the paper's points, the bottom centre line.
 
 All lie on the bottom centre line of the rest body (y at mid-width, z at the bottom
-face), in the finger frame of GEOMETRY.md: x from the clamped end (0) to the tip (L).
+face), in the finger frame (:mod:`warpfinger.geometry.frame`, docs/geometry.md): x from
+the clamped end (0) to the tip (L).
 Each point is located once in the rest mesh (element and barycentric weights), so it is
 read at any frame as a weighted sum of four node positions.
 """
@@ -13,8 +14,7 @@ import math
 
 import numpy as np
 
-PAPER_POINT_COUNT = 6
-"""Paper points 1-6: 1 at the clamp edge, 2-5 the sensors, 6 the tip."""
+from warpfinger.geometry.frame import PAPER_POINT_COUNT, finger_frame
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -47,25 +47,19 @@ class Probes:
 
 
 def bottom_line_frame(scene, mesh) -> tuple[float, float, float, float]:
-    """(L, y_mid, z_bottom, k) of a mesh in the finger frame [m]."""
-    p = mesh.points
-    length = float(p[:, 0].max())
-    y_mid = 0.5 * float(p[:, 1].min() + p[:, 1].max())
-    z0 = float(p[:, 2].min())
-    if scene.clamp.length is not None:
-        k = scene.clamp.length
-    else:
-        k = float(p[mesh.fixed_nodes, 0].max()) if mesh.fixed_nodes.size else 0.0
-    return length, y_mid, z0, k
+    """(L, y_mid, z_bottom, k) of a mesh in the finger frame [m]
+    (:func:`warpfinger.geometry.frame.finger_frame`)."""
+    f = finger_frame(scene, mesh)
+    return f.length, f.y_mid, f.z_bottom, f.clamp_length
 
 
 def make_probes(scene, mesh) -> Probes:
     """Locate the tip, the paper's points and the bottom line (``[output]`` spacing)."""
-    length, y_mid, z0, k = bottom_line_frame(scene, mesh)
+    frame = finger_frame(scene, mesh)
+    length, y_mid, z0, k = frame.length, frame.y_mid, frame.z_bottom, frame.clamp_length
     samples = max(2, math.ceil(length / scene.output.bottom_line_spacing - 1e-9) + 1)
     line_s = np.linspace(0.0, length, samples)
-    paper_x = k + np.arange(PAPER_POINT_COUNT) * (length - k) / (PAPER_POINT_COUNT - 1)
-    xs = np.concatenate(([length], paper_x, line_s))
+    xs = np.concatenate(([length], frame.paper_points_x(), line_s))
     pts = np.column_stack((xs, np.full_like(xs, y_mid), np.full_like(xs, z0)))
     elems, weights = mesh.locator().locate(pts)
     return Probes(length=length, clamp_length=k, tip=pts[0], paper_points=pts[1:7],

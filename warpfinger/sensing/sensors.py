@@ -14,7 +14,7 @@ rest x [m] on the line (y = W/2, z = 0). Models:
 - ``strain``: axial engineering strain of the bottom face over l, the change of its
   arc length relative to the settled length [1].
 
-Bend and strain sensors must lie inside the free length [k, L] (GEOMETRY.md).
+Bend and strain sensors must lie inside the free length [k, L] (docs/geometry.md).
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from warpfinger.errors import WarpfingerError
+from warpfinger.geometry.frame import paper_points_x
 
 __all__ = ["SENSOR_KINDS", "SENSOR_UNITS", "SensorError", "Candidates", "candidate_sites",
            "paper_points_x", "build_candidates", "sensor_fits", "line_positions",
@@ -45,7 +46,7 @@ class SensorError(WarpfingerError):
 
 def candidate_sites(length: float, clamp_length: float, count: int = 24,
                     near_tip: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """The N candidate sites of GEOMETRY.md: x_i = k + i (L - k) / (N + 1), i = 1..N.
+    """The N candidate sites of docs/geometry.md: x_i = k + i (L - k) / (N + 1), i = 1..N.
 
     Args:
         length: L [m].
@@ -65,11 +66,6 @@ def candidate_sites(length: float, clamp_length: float, count: int = 24,
         keep = x <= paper_points_x(length, clamp_length)[4] + _TOL
         i, x = i[keep], x[keep]
     return i, x
-
-
-def paper_points_x(length: float, clamp_length: float) -> np.ndarray:
-    """Rest x of the paper's points 1-6, x_j = k + (j - 1)(L - k) / 5 [m], shape (6,)."""
-    return clamp_length + np.arange(6) * (length - clamp_length) / 5.0
 
 
 def sensor_fits(x, kind: str, sensor_length: float, length: float,

@@ -2,7 +2,7 @@
 
 Small-deflection cantilever clamped at s = 0 (the clamp edge, rest x = k) with free
 length L_f; w(s) is the transverse deflection, kappa = w'' the curvature. Two exact
-relations make the tip a weighted sum of sensor readings (PAPER.md, "Beam theory"):
+relations make the tip a weighted sum of sensor readings (docs/paper.md, "Beam theory"):
 
 - ``EI w'''' = q``: the fourth difference over five equally spaced points is
   ``h^4 q / EI``, so ``w_tip = -w_{n-4} + 4 w_{n-3} - 6 w_{n-2} + 4 w_{n-1} + h^4 q/EI``.
@@ -64,7 +64,7 @@ class TipFormula:
             self.load_coefficient * q_over_ei
 
 
-# --- Finite-difference forms (equally spaced points, PAPER.md) -------------------------
+# --- Finite-difference forms (equally spaced points, docs/paper.md) -------------------------
 
 def fd_deflection_formula(free_length: float, intervals: int = 5) -> TipFormula:
     """The paper's backward fourth difference: tip from the four points before it.
@@ -186,7 +186,7 @@ def curvature_formula(positions, free_length: float, root: str = "extrapolate",
     - ``extrapolate``: linear through the first two sensors, plus the load term
       ``q/EI * p1 p2 / 2`` that makes it exact for a quadratic kappa (uniform load);
     - ``constant``: equal to the first sensor (O(h));
-    - ``drop``: zero, i.e. the root term left out (O(h), PAPER.md);
+    - ``drop``: zero, i.e. the root term left out (O(h), docs/paper.md);
     - ``measured``: the first position is 0 (a sensor at the clamp edge).
 
     A bend sensor of length l reads the mean curvature over its window,

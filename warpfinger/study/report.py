@@ -1,6 +1,6 @@
 """``DIR/report.md`` of ``warpfinger reproduce``, and its PNG figures (matplotlib).
 
-The report states every claim of the paper (PAPER.md) that the study checks, with its
+The report states every claim of the paper (docs/paper.md) that the study checks, with its
 number and PASS / FAIL, then the tables and figures behind them. All numbers come from
 the study's ``study.json`` (:func:`warpfinger.study.reproduce.study_json`); the figures also
 read the case files and the readouts' predictions. Files are written to a temporary
@@ -25,16 +25,9 @@ _PROTOCOL_NAMES = {"paper": "paper (in sample)", "lopo": "leave one pressure out
 
 
 def _publish(path: Path, data: bytes) -> Path:
-    from warpfinger.export.frames import publish_file
-    from warpfinger.geometry.mesh import atomic_path
+    from warpfinger.run.atomic import write_bytes
 
-    tmp = atomic_path(path)
-    try:
-        tmp.write_bytes(data)
-        publish_file(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
+    return write_bytes(path, data)
 
 
 def _save(fig, path: Path) -> Path:
@@ -223,7 +216,7 @@ def _setup(summary: dict) -> list[str]:
         f"Command: `{summary['command']}`" + (" (quick: the coarse mesh, the same schedules)"
                                               if summary["quick"] else ""),
         "",
-        f"- Finger: the default PneuNet (GEOMETRY.md), {sc['tet_count']:,} tets / "
+        f"- Finger: the default PneuNet (docs/geometry.md), {sc['tet_count']:,} tets / "
         f"{sc['node_count']:,} nodes (grid spacing {sc['max_size_mm']:g} mm, at least "
         f"{sc['min_layers']} element(s) through the walls), wall contact "
         f"{'on' if sc['contact'] else 'off'}, device {sc['device']}.",
@@ -328,6 +321,52 @@ def _substrate_section(summary: dict) -> list[str]:
     return out
 
 
+def _weights(values, digits: int = 2) -> str:
+    return ", ".join(f"{v:+.{digits}f}" for v in values)
+
+
+def _beam_section(summary: dict) -> list[str]:
+    """Claim 1: fitted deflection weights of points 2-5 beside the beam equation's."""
+    beam = summary.get("beam")
+    if not beam:
+        return ["No level case: claim 1 was not checked."]
+    th = beam["theory"]
+    out = [f"Points 2-5 at s = {', '.join(_f(p, 1) for p in beam['positions_mm'])} mm from the "
+           f"clamp edge (h = {_f(beam['h_mm'], 1)} mm, free length "
+           f"{_f(beam['free_length_mm'], 1)} mm). `EI w'''' = q` by the backward fourth "
+           "difference gives `w_tip = -w2 + 4 w3 - 6 w4 + 4 w5 + h^4 q / EI` "
+           f"(weights {_weights(th['fd'], 0)}); the clamp-constrained polynomial through the "
+           f"four points gives ({_weights(th['polynomial'])}). Fitted: least squares of tip z on "
+           "the four z deflections of the case's frames (intercept, no penalty). The "
+           "condition number is that of the standardised readings: where it is large the frames "
+           "hold almost one shape, many weight vectors predict the tip equally well, and the "
+           "weights' difference matters only as the gap between the two predictions (its RMS).",
+           "",
+           "| case | peak tip z [mm] | peak tip angle [deg] | fitted w2..w5 | fitted - beam | "
+           "condition | R^2 z fitted / beam / polynomial | RMSE z beam [mm] | gap RMS [mm] |",
+           "|---|---|---|---|---|---|---|---|---|"]
+    for name, c in beam["cases"].items():
+        mark = " (small deflection)" if name == beam["small"] else ""
+        out.append(f"| {name}{mark} | {_f(c['peak_tip_z_mm'], 2)} | {_f(c['peak_angle_deg'], 1)}"
+                   f" | {_weights(c['fitted'])} | {_weights(c['difference'])} | "
+                   f"{c['condition']:.3g} | {_f(c['fitted_r2'])} / {_f(c['fd_r2'])} / "
+                   f"{_f(c['polynomial_r2'])} | {_f(c['fd_rmse_mm'], 3)} | "
+                   f"{_f(c['difference_rms_mm'], 3)} |")
+    out += ["", "What the four deflections cannot see, at each case's peak deflection:", "",
+            "| case | load term h^4 q/EI [mm] | as q/EI [1/m^3] | root curvature [1/m]: "
+            "measured / implied by the clamp polynomial |", "|---|---|---|---|"]
+    for name, c in beam["cases"].items():
+        out.append(f"| {name} | {_f(c['load_term_mm'], 3)} | {c['load_q_over_ei_per_m3']:.3g} | "
+                   f"{_f(c['root_curvature_per_m'], 3)} / "
+                   f"{_f(c['root_curvature_polynomial_per_m'], 3)} |")
+    out += ["", "The load term is the part of the tip the weighted sum misses (no deflection "
+            "sensor sees a distributed load); the curvature at the clamp edge enters the tip "
+            "through `integral (L_f - s) kappa ds` with the longest lever arm and has no sensor. "
+            "The theory is linear (small rotations): the larger levels show where its weights "
+            "stop describing the finger."]
+    return out
+
+
 def _commands(summary: dict) -> list[str]:
     cmd = summary["command"] or "warpfinger reproduce --out DIR"
     return ["```bash", f"{cmd}        # this report, study.json and every figure",
@@ -356,6 +395,7 @@ def report_markdown(summary: dict) -> str:
              "displacement from the settled state.", "",
              f"![measured against predicted tip]({fig['tip']})", "",
              f"![R^2 and RMSE per pressure]({fig['scores']})", ""] + _readout_table(summary) + [
+             "", "## Claim 1: beam-theory weights", ""] + _beam_section(summary) + [
              "", "## Held out: the honest gap", "",
              "The paper fitted and scored each readout on the same series. `lopo` fits on two "
              "pressures and scores the third; `heldout-schedule` fits on the three level "

@@ -128,64 +128,24 @@ def plan_study(scene) -> list:
             + plan_cases(scene, schedule="random"))
 
 
-def _scene_difference(a: str, b: str) -> str:
-    """The first key where two scene TOML texts differ, as 'section.key: A vs B'."""
-    import tomllib
-
-    def flat(d, prefix=""):
-        out = {}
-        for k, v in d.items():
-            if isinstance(v, dict):
-                out.update(flat(v, f"{prefix}{k}."))
-            else:
-                out[f"{prefix}{k}"] = v
-        return out
-
-    fa, fb = flat(tomllib.loads(a)), flat(tomllib.loads(b))
-    for key in sorted(set(fa) | set(fb)):
-        if fa.get(key) != fb.get(key):
-            return f"{key} = {fa.get(key, '(absent)')!r} there, {fb.get(key, '(absent)')!r} here"
-    return "the scene text"
-
-
 def reusable_cases(run_dir: Path, scene, mesh, cases) -> tuple[list, list]:
     """Split ``cases`` into (already finished in ``run_dir``, still to simulate).
 
-    A case file is reused only when it is complete and was simulated from this very scene
-    (the same resolved TOML) on this very mesh (the same rest node positions and tets).
+    The rule of ``warpfinger simulate`` (:func:`warpfinger.run.runs.finished_cases`): a
+    complete case file of this very scene (the same resolved TOML) on this very mesh (the
+    same rest node positions and tets) is reused.
 
     Raises:
-        ReproduceError: a case file of another scene or mesh (the folder belongs to another
-            study: reusing it would mix two fingers in one report).
+        RunError: a case file that is unreadable, or of another scene or mesh (the folder
+            belongs to another study: reusing it would mix two fingers in one report).
     """
-    from warpfinger.run.runs import RunError, load_case
+    from warpfinger.run.runs import expected_frames, finished_cases
 
-    done, todo = [], []
-    text = scene.to_toml()
-    for spec in cases:
-        path = Path(run_dir) / f"{spec.name}.npz"
-        if not path.is_file():
-            todo.append(spec)
-            continue
-        try:
-            case = load_case(path)
-        except RunError as exc:
-            raise ReproduceError(f"{path}: unreadable ({exc}); remove it to re-simulate") from None
-        if case["scene_toml"] != text:
-            raise ReproduceError(f"{path} was simulated from another scene "
-                                 f"({_scene_difference(case['scene_toml'], text)}): give "
-                                 "another --out, or remove the old run folder")
-        rest, tets = case.arrays.get("rest_points_m"), case.arrays.get("tets")
-        if (rest is None or tets is None or rest.shape != mesh.points.shape
-                or tets.shape != mesh.tets.shape or not np.array_equal(rest, mesh.points)
-                or not np.array_equal(tets, mesh.tets)):
-            raise ReproduceError(f"{path} was simulated on another mesh: give another --out, "
-                                 "or remove the old run folder")
-        if not bool(case.arrays.get("complete", True)):
-            todo.append(spec)
-        else:
-            done.append(spec)
-    return done, todo
+    rate = scene.output.frame_rate
+    frames = {s.name: expected_frames(s.schedule.duration_s, rate) for s in cases}
+    finished = finished_cases(run_dir, scene.to_toml(), mesh, frames)
+    done = [s for s in cases if s.name in finished]
+    return done, [s for s in cases if s.name not in finished]
 
 
 def _simulate(scene, mesh, todo, run_dir: Path, options: StudyOptions, stream) -> None:
@@ -391,8 +351,10 @@ class _Phases:
 
 
 def _study(options: StudyOptions, out: Path, *, substrate: bool, stream) -> Study:
+    from warpfinger.geometry.frame import clamp_length
     from warpfinger.geometry.mesher import build_mesh
     from warpfinger.run.runs import load_case
+    from warpfinger.study.claim_beam import beam_claim
     from warpfinger.study.sweep import data_from_run
 
     label = "reproduce (substrate)" if substrate else "reproduce"
@@ -408,12 +370,13 @@ def _study(options: StudyOptions, out: Path, *, substrate: bool, stream) -> Stud
         _simulate(scene, mesh, todo, run_dir, options, stream)
     phases.next("simulate")
     cases = [load_case(run_dir / f"{s.name}.npz") for s in specs]
-    numbers = {"motion": {c.name: dict(tip_motion(c, scene.clamp.length),
+    numbers = {"motion": {c.name: dict(tip_motion(c, clamp_length(scene, mesh)),
                                        pass_through_mm=_pass_through(run_dir, c.name))
                           for c in cases}, "readouts": {}, "sweeps": {}}
     datas = {k: data_from_run(cases, kind=k) for k in SENSOR_KINDS}
     for kind, data in datas.items():
         numbers["readouts"][kind] = paper_readout(data)
+    numbers["beam"] = beam_claim(cases, clamp_length(scene, mesh))
     phases.next("readouts")
     for kind, data in datas.items():
         numbers["sweeps"][kind] = _sweep(data, out / f"sweep_{kind}", cases[0], options.exports,
@@ -465,7 +428,7 @@ def run_study(options: StudyOptions, *, stream=sys.stderr) -> dict:
         The numbers written to ``out/study.json``.
     """
     from warpfinger.study.report import write_report
-    from warpfinger.run.simulate import write_json
+    from warpfinger.run.runs import write_json
 
     out = check_out_dir(options.out)
     if options.jobs is not None and (isinstance(options.jobs, bool) or options.jobs < 1):
@@ -511,7 +474,7 @@ def _r2_text(values: dict) -> str:
 
 def check_claims(numbers: dict, variant: dict | None = None, *,
                  substrate_note: str | None = None) -> list[dict]:
-    """The paper's claims (PAPER.md), each with its number and PASS / FAIL / N/A.
+    """The paper's claims (docs/paper.md), each with its number and PASS / FAIL / N/A.
 
     Args:
         numbers: :attr:`Study.numbers` of the base study.
@@ -521,6 +484,12 @@ def check_claims(numbers: dict, variant: dict | None = None, *,
     levels = [c for c, m in numbers["motion"].items() if not c.startswith("random")]
     defl, bend = numbers["readouts"]["deflection"], numbers["readouts"]["bend"]
     out = []
+    if numbers.get("beam"):
+        from warpfinger.study.claim_beam import claim_row
+
+        out.append(_claim("1", "the tip deflection is a weighted sum of points 2-5 with the "
+                          "discretised beam equation's weights", *claim_row(numbers["beam"],
+                                                                             TARGET_R2)))
     for target, what in (("z", "tip deflection z (the paper's)"), ("x", "tip x")):
         r2 = _level_r2(defl, "paper", target, levels)
         out.append(_claim(f"3-{target}", f"R^2 > {TARGET_R2} at 4, 10 and 19 kPa: deflection "

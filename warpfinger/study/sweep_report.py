@@ -11,7 +11,6 @@ import csv
 import io
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +23,9 @@ FIGURES = ("r2_rmse_vs_k.png", "trajectory_best.png", "per_case_best.png")
 
 
 def _atomic_bytes(path: Path, data: bytes) -> Path:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-    return path
+    from warpfinger.run.atomic import write_bytes
+
+    return write_bytes(path, data)
 
 
 def _num(v) -> float | None:

@@ -4,28 +4,35 @@
 (+ contact) = 0 on the free components, the same equations whose solution
 ``SolverExplicit.relax`` approaches by damped dynamics. It works on the host in float64:
 
-- the residual is ``warpfinger.fem.reference_numpy``'s forces (the same formulas as the Warp
-  kernels, cross-checked against them in tests/test_performance.py) plus the contact
-  penalty's, so Newton can drive it far below the float32 noise of the device step;
-- the tangent K = -dr/dx is assembled exactly, per element by complex-step
-  differentiation of the element force, K_e[:, j] = -Im f_e(x_e + i h e_j) / h with
-  h = 1e-30 (no subtractive cancellation, exact to float64 rounding for a function
-  analytic in x; Squire & Trapp 1998, SIAM Review 40:110). The nodal volumetric term
+- the potential, residual and tangent are sums over a list of energy terms
+  (``warpfinger.fem.terms``, docs/terms.md: deviatoric Yeoh, the volumetric scheme,
+  follower pressure, contact; gravity and the point load fold into one constant force),
+  whose forces are ``warpfinger.fem.reference_numpy``'s (the formulas of the Warp kernels,
+  cross-checked in tests/test_performance.py), so Newton can drive the residual far below
+  the float32 noise of the device step;
+- the tangent K = -dr/dx is the sum of the terms' analytic Hessians (the elastic blocks
+  from ``warpfinger.kernels.hessian`` in float64), scattered into CSR by
+  ``warpfinger.fem.assembly`` through a map built once. The nodal volumetric term
   E_vol = sum_a V_a U(v_a / V_a), v_a = sum_{e ni a} v_e / 4, adds two parts: the
-  per-element geometric part p_e d^2 v_e / dx^2 with p_e = (1/4) sum_{a in e} U'(J_a)
-  (complex-stepped with p_e held), and B^T diag(K / V_a) B with B = dv / dx (rows: nodes),
-  which couples every node to its second ring. Follower pressure contributes the exact
-  load stiffness of -p a / 6 per face node (a non-symmetric matrix on an open surface,
-  symmetric on a closed cavity), complex-stepped per face. With the edge-smoothed
-  deviatoric strain (``warpfinger.fem.smoothing``) the deviatoric part is G^T C G instead, G
-  the constant map from positions to the edge domains' F_k and C block diagonal with
-  V_k dP/dF(F_k) (9 x 9, complex-stepped per edge); it couples the nodes around each
-  edge, so the factorisation fills more (measured 3x the element scheme's LU time at
-  7,650 tets). Contact adds the
-  Gauss-Newton part k_s g g^T of each active vertex-triangle pair (g = dd/dx, the
-  curvature of the distance dropped), which keeps the matrix positive semi-definite;
-- the linear systems are solved by sparse LU (``scipy.sparse.linalg.splu``) on the free
-  components.
+  per-element geometric part p_e d^2 v_e / dx^2 with p_e = (1/4) sum_{a in e} U'(J_a), and
+  B^T diag(K / V_a) B with B = dv / dx (rows: nodes), which couples every node to its
+  second ring and is returned apart (``tangent_parts``). Follower pressure contributes
+  the exact load stiffness of -p a / 6 per face node (a non-symmetric matrix on an open
+  surface, symmetric on a closed cavity). With the edge-smoothed deviatoric strain
+  (``warpfinger.fem.smoothing``) the deviatoric part is G^T C G instead, G the constant
+  map from positions to the edge domains' F_k and C block diagonal with V_k dP/dF(F_k)
+  (9 x 9 per edge); it couples the nodes around each edge, so the factorisation fills
+  more (BENCHMARKS.md). Contact adds the Gauss-Newton part k_s g g^T of each active
+  vertex-triangle pair (g = dd/dx, the curvature of the distance dropped), which keeps
+  the matrix positive semi-definite. ``complex_step_tangent_parts`` assembles the same
+  matrix by complex-step differentiation of the element, face and edge forces,
+  K_e[:, j] = -Im f_e(x_e + i h e_j) / h with h = 1e-30 (exact to float64 rounding for a
+  function analytic in x; Squire & Trapp 1998, SIAM Review 40:110), the independent check
+  of the analytic Hessians (tests/test_terms.py);
+- the linear systems are solved on the free components by a sparse direct solver
+  (``warpfinger.fem.solvers.linear``: MKL PARDISO or SuperLU, the scene's
+  ``[solver] linear``), whose ordering and symbolic analysis are kept while the pattern
+  holds.
 
 Globalisation. Each Newton step backtracks until the total potential decreases enough
 (Armijo; the system is conservative, follower pressure on a closed cavity having the
@@ -60,9 +67,13 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from warpfinger.fem.assembly import Assembler, block_indices
 from warpfinger.fem.model import Model, State, Control
-from warpfinger.fem.reference_numpy import ReferenceModel, elastic_forces, pressure_forces
+from warpfinger.fem.reference_numpy import ReferenceModel, pressure_forces
+from warpfinger.fem.terms import Clamp, Loads, model_terms
+from warpfinger.fem.terms.contact import closest_weights
 from warpfinger.fem.solvers.explicit import SimulationError, deviatoric_scheme
+from warpfinger.fem.solvers.linear import SingularSystem, make_linear_solver
 
 _H = 1.0e-30
 """Complex step [m]: far below any length, so Im f(x + i h) / h is f'(x) to rounding."""
@@ -140,43 +151,6 @@ def _face_force(xf, p_face):
     return np.repeat(f[:, None, :], 3, axis=1)
 
 
-def closest_weights(p, a, b, c):
-    """Barycentric weights (P, 3) of the points of triangles abc closest to p, float64.
-
-    The Voronoi-region walk of ``kernels.contact.triangle_closest_weights`` (Ericson 2005,
-    5.1.5) over arrays (P, 3): vertices, then edges, then the face, first match wins.
-    """
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
-    bp = p - b
-    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
-    cp = p - c
-    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
-    vc, vb, va = d1 * d4 - d3 * d2, d5 * d2 - d1 * d6, d3 * d6 - d5 * d4
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v_ab = d1 / (d1 - d3)
-        w_ac = d2 / (d2 - d6)
-        w_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        denom = 1.0 / (va + vb + vc)
-    v_f, w_f = vb * denom, vc * denom
-    one, zero = np.ones_like(d1), np.zeros_like(d1)
-    cases = [
-        ((d1 <= 0) & (d2 <= 0), (one, zero, zero)),
-        ((d3 >= 0) & (d4 <= d3), (zero, one, zero)),
-        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), (1 - v_ab, v_ab, zero)),
-        ((d6 >= 0) & (d5 <= d6), (zero, zero, one)),
-        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), (1 - w_ac, zero, w_ac)),
-        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), (zero, 1 - w_bc, w_bc)),
-    ]
-    w = np.stack([1 - v_f - w_f, v_f, w_f], axis=1)
-    taken = np.zeros(len(d1), dtype=bool)
-    for mask, value in cases:
-        use = mask & ~taken
-        w[use] = np.stack(value, axis=1)[use]
-        taken |= use
-    return w
-
-
 def _complex_jacobian(fn, xe):
     """-d fn / d xe by complex step: xe (E, k, 3) real -> (E, 3k, 3k), rows = force comps."""
     E, k, _ = xe.shape
@@ -190,11 +164,7 @@ def _complex_jacobian(fn, xe):
     return out
 
 
-def _block_indices(conn):
-    """COO (rows, cols) of the (3k x 3k) blocks of elements with node lists ``conn`` (E, k)."""
-    dof = (3 * conn[:, :, None] + np.arange(3)).reshape(conn.shape[0], -1)   # (E, 3k)
-    n = dof.shape[1]
-    return (np.repeat(dof, n, axis=1).ravel(), np.tile(dof, (1, n)).ravel())
+_block_indices = block_indices
 
 
 class SolverStatic:
@@ -232,29 +202,44 @@ class SolverStatic:
         ref = self.ref
         n = ref.node_count
         self.mass = model.node_mass_np.astype(np.float64)
-        self.free = ~ref.fixed.ravel()
+        self.family = model.element
+        self.clamp = Clamp(ref.fixed)
+        """Held components (``ref.fixed``, by reference) and their elimination."""
+        self.free = self.clamp.free
+        self.terms = model_terms(model, ref, self.family, contact=contact)
+        """Energy terms of the potential (``warpfinger.fem.terms``): the nonlinear ones make
+        ``energy``, ``residual`` and ``tangent_parts``, the linear ones (gravity, point
+        load) the constant force of ``_loads``."""
+        self._assembler = Assembler(n)
+        self._contact_term = next((t for t in self.terms if t.name == "contact"), None)
         self._G = None  # edge scheme: F_k = G x, built at the first tangent
         self._indices = None  # sparsity patterns, built at the first tangent (2.3 kB / tet)
         self._node_stiffness = ref.bulk / ref.node_rest_volume           # d^2 E / d v_a^2
         self._shape = (3 * n, 3 * n)
-        self._pair_cache = None
-        self._surface_index = None  # model node -> surface vertex, for the contact pairs
-        self._scratch = model.state() if contact is not None else None
         self.continuations = 0
         """Solves that passed a limit point by pseudo-transient continuation."""
+        self.linear = make_linear_solver(getattr(config, "linear", "auto"))
+        """Sparse direct solver of the Newton systems (its ``name`` goes in the records)."""
 
     # --- residual and tangent ----------------------------------------------------------
 
     def _loads(self, control: Control):
-        m = self.model
+        """(cavity pressures [Pa], the linear terms' constant nodal force [N]) of ``control``."""
         pressure = control.pressure.numpy().astype(np.float64)
-        f = self.mass[:, None] * self.ref.gravity[None, :]
-        if m.load_node_count:
-            nodes = m.load_nodes.numpy()
-            w = m.load_weights.numpy().astype(np.float64)
-            force = control.point_force.numpy().astype(np.float64)[0]
-            np.add.at(f, nodes, w[:, None] * force[None, :])
+        loads = Loads(pressure=pressure,
+                      point_force=control.point_force.numpy().astype(np.float64)[0])
+        f = np.zeros((self.ref.node_count, 3))
+        for term in self.terms:
+            if term.linear:
+                f += term.load_force(loads)
         return pressure, f
+
+    def _nonlinear(self):
+        return [t for t in self.terms if not t.linear]
+
+    @staticmethod
+    def _at(pressure) -> Loads:
+        return Loads(pressure=np.asarray(pressure, dtype=np.float64), point_force=np.zeros(3))
 
     def energy(self, x: np.ndarray, pressure, f_const) -> float:
         """Total potential Pi(x) [J] whose negative gradient is ``residual`` (closed cavities).
@@ -263,47 +248,18 @@ class SolverStatic:
         - sum_a f_a . x_a (+ contact), the pressure term being -p times the cavity volume
         (faces wound into the cavity).
         """
-        ref = self.ref
-        xt = x[ref.tets]
-        edges = xt[:, 1:] - xt[:, :1]
-        F = np.swapaxes(edges, 1, 2) @ ref.dm_inv
-        J = np.linalg.det(F)
-        Fd, Vd = (F, ref.rest_volume) if ref.domains is None else (
-            ref.domains.average(F), ref.domains.volume)
-        a = np.linalg.det(Fd) ** (-2.0 / 3.0) * np.einsum("...ij,...ij->...", Fd, Fd) - 3.0
-        w = a * (ref.c10 + a * (ref.c20 + a * ref.c30))
-        total = float(np.dot(Vd, w))
-        if ref.nodal:
-            # The current volume itself (det Ds / 6), as the forces use it; J V_e differs
-            # by the float32 rounding of V_e and Dm^-1 (measured 1e-5 of the gradient).
-            v_e = np.linalg.det(np.swapaxes(edges, 1, 2)) / 6.0
-            v_a = np.bincount(ref.tets.ravel(), weights=np.repeat(v_e / 4.0, 4),
-                              minlength=ref.node_count)
-            total += float(np.sum(0.5 * ref.bulk * (v_a - ref.node_rest_volume) ** 2
-                                  / ref.node_rest_volume))
-        else:
-            total += float(np.dot(ref.rest_volume, 0.5 * ref.bulk * (J - 1.0) ** 2))
-        if len(ref.faces):
-            p = np.broadcast_to(np.asarray(pressure, dtype=np.float64),
-                                (int(ref.face_cavity.max()) + 1,))[ref.face_cavity]
-            xf = x[ref.faces]
-            triple = np.einsum("ij,ij->i", xf[:, 0], np.cross(xf[:, 1], xf[:, 2]))
-            total += float(np.dot(p, triple)) / 6.0
-        free = ~ref.fixed
-        total -= float(np.sum((f_const * x)[free]))
-        if self.contact is not None:
-            total += self._contact_energy(x)
-        return total
+        loads = self._at(pressure)
+        total = sum(term.energy(x, loads) for term in self._nonlinear())
+        free = ~self.ref.fixed
+        return float(total - np.sum((f_const * x)[free]))
 
     def residual(self, x: np.ndarray, pressure, f_const) -> np.ndarray:
         """r(x) [N], (node_count, 3): all forces with gravity, constrained components 0."""
-        r = elastic_forces(self.ref, x) + f_const
-        if len(self.ref.faces):
-            r += pressure_forces(self.ref, x, pressure)
-        if self.contact is not None:
-            r += self._contact_forces(x)
-        r[self.ref.fixed] = 0.0
-        return r
+        loads = self._at(pressure)
+        r = f_const.copy()
+        for term in self._nonlinear():
+            r -= term.gradient(x, loads)
+        return self.clamp.zero(r)
 
     def tangent(self, x: np.ndarray, pressure) -> sp.csr_matrix:
         """K = -dr/dx (3n x 3n), exact but for the contact curvature (module docstring)."""
@@ -331,8 +287,22 @@ class SolverStatic:
 
         K_local couples the nodes of one element (or face, or contact pair; with the edge
         scheme, the nodes around one edge) only; the second-ring coupling of the nodal
-        volume stays factored, for the augmented solve.
+        volume stays factored, for the augmented solve. The sum of the terms' analytic
+        Hessians (``warpfinger.fem.terms``, ``warpfinger.fem.assembly``); the pressure
+        term's only where a pressure is nonzero.
         """
+        loads = self._at(pressure)
+        parts = []
+        for term in self._nonlinear():
+            if term.name == "pressure" and not np.any(term.face_pressure(loads) != 0.0):
+                continue
+            parts.append(term.hessian(x, loads))
+        K, low_rank = self._assembler.assemble(parts)
+        return K, (None if low_rank is None else low_rank[0])
+
+    def complex_step_tangent_parts(self, x: np.ndarray, pressure):
+        """``tangent_parts`` by complex-step differentiation of the element, face and edge
+        forces (module docstring): the independent check of the analytic Hessians."""
         ref = self.ref
         rows, cols, face_rows, face_cols, b_rows, b_cols = self._patterns()
         xt = x[ref.tets]
@@ -409,105 +379,28 @@ class SolverStatic:
     # --- contact ---------------------------------------------------------------------
 
     def _contact_pairs(self, x):
-        """(vertex, triangle nodes, weights, k, g = delta - d, n) of the pairs at ``x``."""
-        key = x.tobytes()
-        if self._pair_cache is not None and self._pair_cache[0] == key:
-            return self._pair_cache[1]
-        self._scratch.set_positions(x)
-        c = self.contact
-        # Vertices a little beyond the thickness too: whether a vertex touches is decided
-        # in float64 below (a float32 test at the skin's edge flipped pairs in and out).
-        s, tri, _, k = c.pairs(self._scratch, reach=c.thickness * (1.0 + 1e-3))
-        # The touching vertices from the device; their nearest candidate triangle chosen
-        # again in float64, and its closest point, so that the energy is the float64 minimum
-        # over the candidates (continuous where the nearest triangle changes: a float32
-        # choice between two nearly equidistant triangles left jumps in it far above what a
-        # converging Newton step decreases, and stalled the line search) and the force its
-        # exact gradient.
-        if len(s):
-            if self._surface_index is None:
-                self._surface_index = np.full(self.ref.node_count, -1, dtype=np.int64)
-                self._surface_index[c.surface_nodes] = np.arange(c.vertex_count)
-            where = self._surface_index[s]
-            cand = c._candidates.numpy()[where]                       # (P, width) tris
-            count = c._count.numpy()[where]
-            valid = np.arange(cand.shape[1])[None, :] < count[:, None]
-            pair, col = np.nonzero(valid)
-            ctri = c.surface_nodes[c.surface_tris[cand[pair, col]]].astype(np.int64)
-            cw = closest_weights(x[s[pair]], x[ctri[:, 0]], x[ctri[:, 1]], x[ctri[:, 2]])
-            cd = np.linalg.norm(x[s[pair]] - np.einsum("pi,pij->pj", cw, x[ctri]), axis=1)
-            dist = np.full(valid.shape, np.inf)
-            dist[pair, col] = cd
-            best = np.argmin(dist, axis=1)
-            cand_best = cand[np.arange(len(s)), best]
-            tri = c.surface_nodes[c.surface_tris[cand_best]].astype(np.int64)
-        w = closest_weights(x[s], x[tri[:, 0]], x[tri[:, 1]], x[tri[:, 2]])
-        diff = x[s] - np.einsum("pi,pij->pj", w, x[tri])
-        d = np.linalg.norm(diff, axis=1)
-        n = diff / np.where(d > 1e-15, d, 1.0)[:, None]
-        gap = np.maximum(self.contact.thickness - d, 0.0)
-        out = (s, tri, w, k, gap, n)
-        self._pair_cache = (key, out)
-        return out
+        """(vertex, triangle nodes, weights, k, g = delta - d, n) of the pairs at ``x``
+        (``warpfinger.fem.terms.contact.Contact.pairs``)."""
+        return self._contact_term.pairs(x)
 
     def _contact_step_limit(self, x, step) -> float:
-        """Largest alpha <= 1 that moves no surface vertex through its nearest triangle.
-
-        A penalty acts only inside the contact thickness, so one Newton step can carry a
-        wall through its neighbour (measured: a 1.3 mm gap crossed in one step on the
-        coarse finger). For each surface vertex s and the nearest admissible triangle
-        within reach of the step (at distance d_s, closest point c = sum w_i x_i), the
-        step moves s toward c by m_s = -(dx_s - sum w_i dx_i) . (x_s - c) / d_s;
-        alpha m_s <= 0.9 d_s keeps s on its side of that triangle. (Not a full continuous
-        collision check: a triangle farther than the nearest one could be crossed by a
-        large step.)
-        """
-        if self.contact is None:
-            return 1.0
-        nodes = self.contact.surface_nodes
-        reach = float(np.linalg.norm(step[nodes], axis=1).max()) * 2.0
-        if reach <= 0.0:
-            return 1.0
-        self._scratch.set_positions(x)
-        face, w, dist = self.contact.clearance(self._scratch, reach + self.contact.thickness)
-        near = np.flatnonzero(face >= 0)
-        if len(near) == 0:
-            return 1.0
-        tri = nodes[self.contact.surface_tris[face[near]]]
-        rel = step[nodes[near]] - np.einsum("pi,pij->pj", w[near], step[tri])
-        gap = x[nodes[near]] - np.einsum("pi,pij->pj", w[near], x[tri])
-        normal = gap / np.maximum(np.linalg.norm(gap, axis=1), 1e-15)[:, None]
-        # Only the approach along x_s - c closes the distance (sliding along the
-        # triangle does not, and a vertex in contact slides a lot in a step).
-        m = np.maximum(-np.einsum("ij,ij->i", rel, normal), 0.0)
-        with np.errstate(divide="ignore"):
-            limit = np.where(m > 0.0, 0.9 * dist[near] / m, np.inf)
-        return float(min(1.0, limit.min()))
+        """Largest alpha <= 1 that every term admits (``EnergyTerm.max_step``: the contact
+        term moves no surface vertex through its nearest triangle)."""
+        return min([1.0] + [t.max_step(x, step) for t in self._nonlinear()])
 
     def _contact_forces(self, x):
-        s, tri, w, k, gap, n = self._contact_pairs(x)
-        fs = (k * gap)[:, None] * n
-        f = np.zeros_like(x)
-        np.add.at(f, s, fs)
-        for i in range(3):
-            np.add.at(f, tri[:, i], -w[:, i, None] * fs)
-        return f
+        return -self._contact_term.gradient(x)
 
     def _contact_energy(self, x):
-        s, tri, w, k, gap, n = self._contact_pairs(x)
-        return float(np.sum(0.5 * k * gap * gap))
+        return self._contact_term.energy(x)
 
     def _contact_tangent(self, x):
-        s, tri, w, k, gap, n = self._contact_pairs(x)
-        if len(s) == 0:
+        """The contact term's Gauss-Newton Hessian as a CSR matrix."""
+        part = self._contact_term.hessian(x)
+        if len(part.conn) == 0:
             return sp.csr_matrix(self._shape)
-        g = np.concatenate([np.ones((len(s), 1)), -w], axis=1)            # (P, 4)
-        blocks = (k[:, None, None, None, None] * g[:, :, None, None, None]
-                  * n[:, None, :, None, None] * g[:, None, None, :, None]
-                  * n[:, None, None, None, :])                          # (P, 4, 3, 4, 3)
-        conn = np.concatenate([s[:, None], tri], axis=1)
-        rows, cols = _block_indices(conn)
-        return sp.coo_matrix((blocks.ravel(), (rows, cols)), shape=self._shape).tocsr()
+        rows, cols = block_indices(part.conn)
+        return sp.coo_matrix((part.blocks.ravel(), (rows, cols)), shape=self._shape).tocsr()
 
     # --- the solve ---------------------------------------------------------------------
 
@@ -688,9 +581,8 @@ class SolverStatic:
         becomes Newton's near the new equilibrium (Kelley & Keyes 1998, SIAM J. Numer.
         Anal. 35:508). Where the energy's backtracking finds no decrease (near convergence
         the decrease of a step falls below the float64 resolution of Pi; touching pairs
-        that come and go put kinks in it) the step is taken if it lowers max |r|: without
-        this the iteration stalled just above its tolerance on the 8 mm finger at 12 kPa,
-        mu driven up by every failed search. It descends to stable equilibria (local
+        that come and go put kinks in it) the step is taken if it lowers max |r| (without
+        it mu is driven up by every failed search: VALIDATION.md). It descends to stable equilibria (local
         minima of Pi).
         """
         free = self.free
@@ -766,25 +658,28 @@ class SolverStatic:
         whose factors stay within the first ring of each node (the product B^T D B would
         couple the second ring: measured 2.8x the factorisation time, default finger).
         K positive definite and C > 0 make the matrix quasi-definite, which has an LDL^T
-        factorisation for every symmetric ordering (Vanderbei 1995, SIAM J. Optim. 5:100),
-        so the LU runs with diagonal pivots (``diag_pivot_thresh=0``) on a fill-reducing
-        column ordering.
+        factorisation for every symmetric ordering (Vanderbei 1995, SIAM J. Optim. 5:100):
+        ``self.linear`` factors it with diagonal pivots on a fill-reducing ordering. The
+        shifts only add to the diagonal, so they keep the pattern and its analysis; a
+        factorisation that finds the matrix singular counts as a failed shift.
         """
         if B is None:
             diag = np.abs(K.diagonal())
+            A, rhs = K.tocsr(), r
         else:
             diag = np.abs(K.diagonal()) + (B.multiply(B)).T @ self._node_stiffness
             C = sp.diags(1.0 / self._node_stiffness)
+            A = sp.bmat([[K, B.T], [B, -C]], format="csr")
+            rhs = np.concatenate([r, np.zeros(B.shape[0])])
+        pad = np.zeros(A.shape[0] - len(r))
         for mu in (0.0, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0):
-            Kmu = K + sp.diags(mu * diag) if mu else K
-            A = Kmu if B is None else sp.bmat([[Kmu, B.T], [B, -C]])
-            rhs = r if B is None else np.concatenate([r, np.zeros(B.shape[0])])
+            A_mu = A + sp.diags(np.concatenate([mu * diag, pad])) if mu else A
             try:
-                d = spla.splu(A.tocsc(), permc_spec="COLAMD",
-                              diag_pivot_thresh=0.0).solve(rhs)[: len(r)]
-            except RuntimeError:  # a zero pivot
+                self.linear.factor(A_mu)
+                d = self.linear.solve(rhs)[: len(r)]
+            except SingularSystem:
                 continue
-            if np.all(np.isfinite(d)) and np.dot(r, d) > 0.0:
+            if np.dot(r, d) > 0.0:
                 return d
         return None
 

@@ -28,7 +28,8 @@ for Ecoflex at nu = 0.49. Here
 ``cfl_safety`` is the scene's ``xpbd_cfl`` (default 0.5), not the explicit solver's
 ``cfl_safety``: for XPBD it trades accuracy, not stability.
 ``frame_substeps`` takes the scene's ``xpbd_substeps`` per frame when given, else the
-fewest substeps that keep below ``stable_dt``.
+fewest substeps that keep below ``stable_dt`` at the frame's start (the stepping loop does
+not shorten them within a frame: the substep is not a stability limit).
 
 Accuracy: XPBD's converged fixed point is not quite implicit Euler: the sweeps move every
 node by h^2 f_j / m per constraint along gradients taken at different iterates, a term
@@ -42,9 +43,11 @@ constraints with compliance 1 / k_s (same kappa, same vertex areas, same Verlet 
 exclusion; ``kernels/xpbd.py``), a Jacobi pass with mass splitting after each sweep. Being
 implicit it sets no limit on the substep (the explicit solver's does).
 
-Checks, forces and energies are the explicit solver's (the same discrete energy), so
-blow-ups are reported with the same :class:`SimulationError` (step, time, element) and the
-clamp reaction is read from the same forces.
+Checks, forces and energies are those of the explicit solver (``base.Solver`` and
+``elastic.ElasticForces``: the same discrete energy), so blow-ups are reported with the same
+:class:`SimulationError` (step, time, element) and the clamp reaction is read from the same
+forces. A force term reaches XPBD through its constraint set (:data:`CONSTRAINTS`); the
+substrate strip has none, and is refused.
 """
 
 from __future__ import annotations
@@ -54,15 +57,15 @@ import math
 import numpy as np
 import warp as wp
 
-from warpfinger.kernels import fem
 from warpfinger.kernels import xpbd as kx
 from warpfinger.fem.model import Control, Model, State
-from warpfinger.fem.solvers.explicit import (RelaxResult, SimulationError, SolverExplicit,
-                                        deviatoric_scheme)
+from warpfinger.fem.solvers.base import (SimulationError, Solver, SolverTermError,
+                                         device_terms)
+from warpfinger.fem.solvers.elastic import (_VOLUMETRIC, ElasticForces, deviatoric_scheme,
+                                            volumetric_scheme)
+from warpfinger.fem.solvers.relax import RelaxResult
 
 __all__ = ["SolverXPBD", "SimulationError", "RelaxResult", "greedy_colours"]
-
-_VOLUMETRIC = {"nodal": 1, "element": 0}
 
 
 def greedy_colours(groups) -> np.ndarray:
@@ -146,7 +149,51 @@ class _Stars:
         self.colours = _colour_lists(self.colour_ids, device)
 
 
-class SolverXPBD:
+class _ContactConstraints:
+    """XPBD's view of the contact term: inequality constraints with compliance 1 / k_s on
+    the penalty model's pairs (same kappa, vertex areas, Verlet lists and exclusion), a
+    Jacobi pass with mass splitting after each sweep (``kernels/xpbd.py``)."""
+
+    def __init__(self, solver: "SolverXPBD", contact):
+        self.solver, self.contact = solver, contact
+        d, n = solver.model.device, solver.model.node_count
+        self.lam = wp.zeros(contact.vertex_count, dtype=float, device=d)
+        self.split = wp.zeros(n, dtype=float, device=d)
+        self.dx = wp.zeros(n, dtype=wp.vec3, device=d)
+
+    def begin(self, state: State) -> None:
+        """Refresh the Verlet lists at ``state`` if needed; count the pairs per node."""
+        c = self.contact
+        c._gather(state)
+        if float(c._move.numpy()[0]) > 0.5 * c.skin:
+            c._build_lists()
+        self.split.zero_()
+        self.lam.zero_()
+        wp.launch(kx.contact_count_kernel, dim=c.vertex_count,
+                  inputs=[state.particle_q, c._nodes, c._tris, c._candidates, c._count,
+                          c.thickness + 0.5 * c.skin],
+                  outputs=[self.split], device=self.solver.model.device)
+
+    def sweep(self, state: State) -> None:
+        """``contact_passes`` Jacobi passes over the constraints, in place on ``state``."""
+        c, s = self.contact, self.solver
+        m = s.model
+        for _ in range(s.contact_passes):
+            wp.launch(kx.contact_project_kernel, dim=c.vertex_count,
+                      inputs=[state.particle_q, c._nodes, c._tris, c._candidates, c._count,
+                              c._k, c.thickness, m.node_inv_mass, m.fixed_mask, s._params,
+                              self.split],
+                      outputs=[self.lam, self.dx], device=m.device)
+            wp.launch(kx.apply_correction_kernel, dim=m.node_count,
+                      inputs=[state.particle_q, state.particle_q_lo], outputs=[self.dx],
+                      device=m.device)
+
+
+CONSTRAINTS = {"contact": _ContactConstraints}
+"""Force terms XPBD can take, by term name, as the constraint sets that model them."""
+
+
+class SolverXPBD(Solver):
     """XPBD solver (substeps with few Gauss-Seidel iterations) on the explicit solver's model.
 
     Args:
@@ -155,40 +202,36 @@ class SolverXPBD:
             ``damping``, ``xpbd_iterations``, ``xpbd_substeps``); None for nodal / 0.5 /
             no damping / 2 iterations / automatic substeps.
         max_speed: Node speed [m/s] above which ``check`` reports a runaway (see
-            :class:`SolverExplicit`).
-        contact: A :class:`warpfinger.fem.contact.ContactPenalty`, or None.
+            :class:`~warpfinger.fem.solvers.base.Solver`).
+        terms: Device force terms; each must have a constraint set in :data:`CONSTRAINTS`
+            (contact), else :class:`SolverTermError`.
+        contact: A :class:`warpfinger.fem.contact.ContactPenalty`, or None (added to terms).
+
+    Raises:
+        SolverTermError: for a term XPBD has no constraints for (the substrate strip).
     """
 
-    check_steps: int = 100
-    """``advance`` runs :meth:`check` this often."""
+    kind = "xpbd"
+    follows_stable_dt = False  # the substep is an accuracy choice (module docstring)
     contact_passes: int = 8
-    """Jacobi passes over the contact constraints after each elastic sweep. Two blocks
-    pressed together (tests/test_solver_xpbd.py): the penalty force read at the XPBD state
-    is 15 times the load with 1 pass (the skin under-resolved), 1.15 with 8, 0.82 with
-    8 iterations x 8 passes (converged: the O(h^2) offset, 6e-8 m, on a 0.3 um closure)."""
+    """Jacobi passes over the contact constraints after each elastic sweep: 8 bring the
+    penalty force read at the XPBD state of two blocks pressed together to 1.15 times the
+    load (VALIDATION.md, "Solvers: measurements behind the defaults")."""
     relax_cfl: float = 0.125
-    """Fraction of the shear-wave limit used by :meth:`relax`. XPBD's fixed point is off the
-    equilibrium by O(h^2) (measured order 2.0 on a stretched cube, tests/test_solver_xpbd.py);
-    on the cantilever at 2 iterations the tip is 2.0 % soft at 0.5 and 0.25 % at 0.25, on
-    the coarse finger at 4 kPa 10.3 % at 0.5, 1.75 % at 0.25 and 0.29 % at 0.125, and at
-    10 kPa, with the walls in contact, 71 % at 0.5, 8.4 % at 0.25 and 2.2 % at 0.125
-    (VALIDATION.md): 0.125 is the largest of these within 3 % of the explicit solver at
-    both pressures. At 19 kPa, applied at once from the settled state, the relaxation
-    inverted an element of the coarse finger at 0.25 and at 0.125 alike while its substep
-    was fixed at the start state's (VALIDATION.md, "XPBD solver: finger at 19 kPa with
-    contact"); it now follows the body (:meth:`relax`). The 19 kPa comparison is made at
-    the end of a long hold, the static state along the dynamic load path (VALIDATION.md,
-    "XPBD solver: finger at the end of a pressure hold against the explicit solver")."""
+    """Fraction of the shear-wave limit used by :meth:`relax`: XPBD's fixed point is off the
+    equilibrium by O(h^2), and 0.125 is the largest substep measured within 3 % of the
+    explicit solver on the coarse finger at 4 and 10 kPa (VALIDATION.md,
+    "Solvers: measurements behind the defaults")."""
+    relax_max_steps = 200_000
     relax_secants: int = 3
-    """:meth:`relax` damps with the smallest of this many last window secants (see there)."""
+    """:meth:`relax` damps with the smallest of this many last window secants
+    (:class:`_MapProbe`)."""
+    relax_extrapolate = True
 
     def __init__(self, model: Model, config=None, *, max_speed: float | None = None,
-                 contact=None):
-        self.model = model
-        self.contact = contact
-        self.volumetric = getattr(config, "volumetric", "nodal")
-        if self.volumetric not in _VOLUMETRIC:
-            raise ValueError(f"volumetric = {self.volumetric!r}: must be 'nodal' or 'element'")
+                 terms=(), contact=None):
+        super().__init__(model, max_speed=max_speed, terms=device_terms(contact, None, terms))
+        self.volumetric = volumetric_scheme(config)
         if deviatoric_scheme(config) != "element":
             raise ValueError("deviatoric = 'edge' is not available with XPBD (its constraints "
                              "are per element); use 'element' or 'auto'")
@@ -198,10 +241,8 @@ class SolverXPBD:
         self.substeps = getattr(config, "xpbd_substeps", None) or None
         if self.iterations < 1:
             raise ValueError(f"iterations = {self.iterations}: must be >= 1")
-        # The explicit solver supplies forces (clamp reaction, residuals), energies, checks.
-        self.forces = SolverExplicit(model, config, max_speed=max_speed, contact=contact,
-                                     deviatoric="element")
-        self.max_speed = self.forces.max_speed
+        # The explicit solver's force pass: clamp reaction, residuals, energies.
+        self.forces = ElasticForces(model, self.volumetric, "element")
         d = model.device
         tets = model.mesh.tets
         self.tet_colour_ids = greedy_colours(np.asarray(tets, dtype=np.int64))
@@ -212,13 +253,17 @@ class SolverXPBD:
         self._lam_vol = wp.zeros(model.tet_count if self.volumetric == "element" else 1,
                                  dtype=float, device=d)
         self._lam_node = wp.zeros(model.node_count, dtype=float, device=d)
-        self._dt_buf = wp.zeros(1, dtype=float, device=d)
         self._launch_cache: dict = {}
         self._probes: tuple[State, State] | None = None  # relax's map-force states
-        if contact is not None:
-            self._lam_contact = wp.zeros(contact.vertex_count, dtype=float, device=d)
-            self._split = wp.zeros(model.node_count, dtype=float, device=d)
-            self._dx = wp.zeros(model.node_count, dtype=wp.vec3, device=d)
+        self.constraints = []
+        for term in self.terms:
+            make = CONSTRAINTS.get(getattr(term, "name", None))
+            if make is None:
+                label = getattr(term, "label", None) or type(term).__name__
+                raise SolverTermError(
+                    f"{label}: the xpbd solver has no constraints for this term (it models "
+                    f"{', '.join(CONSTRAINTS)} only); use solver.kind = 'explicit'")
+            self.constraints.append(make(self, getattr(term, "source", term)))
 
     @property
     def colour_count(self) -> tuple[int, int]:
@@ -226,13 +271,16 @@ class SolverXPBD:
         nodes = int(self.stars.colour_ids.max()) + 1 if self.stars else 0
         return int(self.tet_colour_ids.max()) + 1, nodes
 
-    # --- one step ----------------------------------------------------------------------
+    def summary_fields(self) -> dict:
+        return {"volumetric": self.volumetric, "xpbd_iterations": self.iterations,
+                "xpbd_cfl": self.cfl_safety, "xpbd_substeps_per_frame": self.substeps or 0}
 
-    def compute_forces(self, state: State, control: Control | None = None, *,
-                       elastic: bool = True) -> wp.array:
-        """The explicit solver's forces at ``state`` [N] (see
-        :meth:`SolverExplicit.compute_forces`): the gradient of the same energy."""
-        return self.forces.compute_forces(state, control, elastic=elastic)
+    def tangent_missing(self) -> str | None:
+        """Always a reason: XPBD's equilibrium is its own fixed point, O(h^2) off the
+        energy's, so Newton statics would solve another problem."""
+        return "the xpbd solver (no tangent)"
+
+    # --- one step ----------------------------------------------------------------------
 
     def _iteration_launches(self, state_out: State) -> list:
         m = self.model
@@ -299,9 +347,10 @@ class SolverXPBD:
         predict, sweeps, velocity = self._step_launches(state_in, state_out, control)
         alpha = self.damping if damping is None else float(damping)
         self._params.assign(np.array([dt, 1.0 / (dt * dt), alpha], dtype=np.float32))
-        self.forces.compute_forces(state_in, control, elastic=False)
-        if self.contact is not None:
-            self._contact_begin(state_in)
+        self.forces.zero_scratch(state_in, False)
+        self.forces.launches(state_in, control, elastic=False)
+        for constraints in self.constraints:
+            constraints.begin(state_in)
         predict.launch()
         self._lam_dev.zero_()
         self._lam_vol.zero_()
@@ -309,39 +358,13 @@ class SolverXPBD:
         for _ in range(self.iterations):
             for cmd in sweeps:
                 cmd.launch()
-            if self.contact is not None:
-                for _ in range(self.contact_passes):
-                    self._contact_sweep(state_out)
+            for constraints in self.constraints:
+                constraints.sweep(state_out)
         velocity.launch()
         if self.volumetric == "nodal":
             state_out.node_volume.zero_()
 
-    def _contact_begin(self, state: State) -> None:
-        """Refresh the Verlet lists at ``state`` if needed; count the pairs per node."""
-        c = self.contact
-        c._gather(state)
-        if float(c._move.numpy()[0]) > 0.5 * c.skin:
-            c._build_lists()
-        self._split.zero_()
-        self._lam_contact.zero_()
-        wp.launch(kx.contact_count_kernel, dim=c.vertex_count,
-                  inputs=[state.particle_q, c._nodes, c._tris, c._candidates, c._count,
-                          c.thickness + 0.5 * c.skin],
-                  outputs=[self._split], device=self.model.device)
-
-    def _contact_sweep(self, state: State) -> None:
-        """One Jacobi pass over the contact constraints, applied in place to ``state``."""
-        c, m = self.contact, self.model
-        wp.launch(kx.contact_project_kernel, dim=c.vertex_count,
-                  inputs=[state.particle_q, c._nodes, c._tris, c._candidates, c._count, c._k,
-                          c.thickness, m.node_inv_mass, m.fixed_mask, self._params,
-                          self._split],
-                  outputs=[self._lam_contact, self._dx], device=m.device)
-        wp.launch(kx.apply_correction_kernel, dim=m.node_count,
-                  inputs=[state.particle_q, state.particle_q_lo], outputs=[self._dx],
-                  device=m.device)
-
-    # --- substeps and checks -----------------------------------------------------------
+    # --- substeps ----------------------------------------------------------------------
 
     def stable_dt(self, state: State) -> float:
         """``cfl_safety`` times the explicit estimate without K [s] (module docstring).
@@ -349,17 +372,7 @@ class SolverXPBD:
         Raises:
             SimulationError: if no element has positive volume.
         """
-        m = self.model
-        self._dt_buf.fill_(np.inf)
-        wp.launch(fem.stable_dt_kernel, dim=m.tet_count,
-                  inputs=[state.particle_q, m.tet_indices, m.tet_dm_inv, m.c10, m.c20, m.c30,
-                          0.0, m.density],
-                  outputs=[self._dt_buf], device=m.device)
-        dt = float(self._dt_buf.numpy()[0])
-        if not math.isfinite(dt):
-            raise SimulationError("no element with positive volume: cannot estimate a time "
-                                  "step", step=0, time=0.0)
-        return self.cfl_safety * dt
+        return self.cfl_safety * self.element_dt(state, 0.0)
 
     def frame_substeps(self, state: State, duration: float) -> int:
         """Substeps for an output frame of ``duration`` [s]: the scene's ``xpbd_substeps``,
@@ -368,54 +381,19 @@ class SolverXPBD:
             return int(self.substeps)
         return max(1, math.ceil(duration / self.stable_dt(state)))
 
-    def check(self, state: State, step: int, time: float) -> None:
-        """Raise :class:`SimulationError` on an inverted tet, a non-finite or runaway node
-        (the explicit solver's checks and messages)."""
-        self.forces.check(state, step, time)
+    # --- relaxation --------------------------------------------------------------------
 
-    def energies(self, state: State) -> dict[str, float]:
-        """Elastic, kinetic and gravitational energy [J] (:meth:`SolverExplicit.energies`)."""
-        return self.forces.energies(state)
-
-    def scratch_state(self) -> State:
-        return self.forces.scratch_state()
-
-    # --- drivers -----------------------------------------------------------------------
-
-    def advance(self, state: State, other: State, control: Control, duration: float, *,
-                time: float = 0.0, step: int = 0, on_step=None,
-                substeps: int | None = None) -> tuple[State, State, float, int]:
-        """Integrate for ``duration`` [s] in equal substeps, checking every ``check_steps``.
-
-        Args:
-            state, other: The current state and a second one to swap with.
-            on_step: Called as ``on_step(time, control)`` before every substep.
-            substeps: Substep count; default :meth:`frame_substeps`.
-
-        Returns:
-            (state, other, time, step) after the last substep; ``state`` holds the result.
-        """
-        n = substeps or self.frame_substeps(state, duration)
-        h = duration / n
-        for _ in range(n):
-            if on_step is not None:
-                on_step(time, control)
-            self.step(state, other, control, h)
-            state, other = other, state
-            time, step = time + h, step + 1
-            if step % self.check_steps == 0:
-                self.check(state, step, time)
-        self.check(state, step, time)
-        return state, other, time, step
+    def relax_probe(self, control: Control):
+        return _MapProbe(self, control)
 
     def _relax_probes(self) -> tuple[State, State]:
-        """Two scratch states for :meth:`_map_force`, made once."""
+        """Two states for :meth:`_map_force`, made once."""
         if self._probes is None:
-            self._probes = (self.scratch_state(), self.scratch_state())
+            self._probes = (self.model.state(), self.model.state())
         return self._probes
 
-    def _map_force(self, state: State, probe_in: State, probe_out: State, control: Control,
-                   dt: float, free: np.ndarray, mass: np.ndarray) -> np.ndarray:
+    def _map_force(self, state: State, control: Control, dt: float, free: np.ndarray,
+                   mass: np.ndarray) -> np.ndarray:
         """Out-of-balance force of the XPBD map at ``state`` [N], shape (node_count, 3).
 
         r = M (Phi(x) - x) / h^2 over free components, Phi(x) one undamped substep of h from
@@ -423,136 +401,69 @@ class SolverXPBD:
         converged iterations r = M / h^2 (M / h^2 + K)^-1 f(x) (implicit Euler, linearised),
         which is the true force f for modes with omega h << 1 and filters the stiff volume
         modes, whose true force at the fixed point is the O(h^2) offset times the bulk
-        stiffness (measured: max |f| stays at 0.95 of the load on the coarse finger while
-        the bending settles). With velocity, a substep is v' = v + h r / m, so the
-        explicit relaxation's Rayleigh quotients and critical damping apply to r.
+        stiffness. With velocity, a substep is v' = v + h r / m, so the relaxation's
+        Rayleigh quotients and critical damping apply to r.
         """
+        probe_in, probe_out = self._relax_probes()
         probe_in.assign(state)
         probe_in.particle_qd.zero_()
         self.step(probe_in, probe_out, control, dt, damping=0.0)
         moved = probe_out.positions() - state.positions()
         return np.where(free, mass * moved / (dt * dt), 0.0)
 
-    def relax(self, state: State, control: Control, tol: float = 1e-3,
-              max_steps: int = 200_000, *, monitor_steps: int = 10,
-              check_steps: int = 1000, on_window=None) -> RelaxResult:
-        """Quasi-static solve: damped XPBD substeps until the motion stops, in place.
 
-        The explicit solver's dynamic relaxation (:meth:`SolverExplicit.relax`) with XPBD
-        substeps of ``relax_cfl`` times the shear-wave limit as the integrator (the fixed
-        point's O(h^2) offset, not stability, sets it; refreshed every
-        ``dt_refresh_steps`` of the explicit solver, as there, so that it follows walls
-        that balloon), and three changes that its stopping test needs with this
-        integrator:
+class _MapProbe:
+    """The relaxation's residual for XPBD: the map force (:meth:`SolverXPBD._map_force`,
+    one extra substep per monitor), measured on a step's output, on the host.
 
-        - The force is the XPBD map's, r = M (Phi(x) - x) / h^2 (:meth:`_map_force`, one
-          extra substep per monitor), not the energy's: at XPBD's fixed point the true
-          force of the stiff volume terms stays at about the load (the O(h^2) offset
-          times the bulk stiffness), and Rayleigh quotients of it measured omega = 100-270
-          rad/s on the coarse finger whose bending mode is at 13-16 rad/s. Damping at
-          2 omega then overdamped the bending (it crept at omega_1^2 / alpha) and the
-          windows of 1 / omega were too short to see it: the test passed with the tip
-          10-16 % short (VALIDATION.md).
-        - The secant is taken between window means of u and r (the window's samples
-          average out the ringing of the partly converged sweeps, a few per cent of the
-          load in r), and omega is the smallest of the last ``relax_secants`` of them
-          (at 0.5 of the shear limit single secants alternated between 13 and 1,100 rad/s).
-        - Converged when the remaining motion, extrapolated from the ratio q of the last
-          two window motions, motion * max(1, q / (1 - q)) (a geometric series; at most the
-          last motion for a critically damped mode, q < 1/2), is below ``tol`` of this
-          solve's displacement, from the second window on; q >= 1 never converges. This
-          holds the test off while a mode creeps, whatever omega is.
+    Why not the energy's force: at XPBD's fixed point the true force of the stiff volume
+    terms stays at about the load, and Rayleigh quotients of it see the volume modes, not
+    the bending that is still settling (VALIDATION.md, "Solvers: measurements behind the
+    defaults"). The secant is taken between window means of u and r (the means average
+    out the ringing of the partly converged sweeps), and the driver damps with the
+    smallest of the last ``relax_secants`` of them and extrapolates the motion
+    (``relax_extrapolate``).
+    """
 
-        What it converges to is the XPBD fixed point, O(h^2) off the equilibrium of the
-        energy (coarse finger at 4 kPa, tools/validate_xpbd.py).
+    samples_input = False
 
-        Returns:
-            A :class:`RelaxResult`; ``residual`` is max |r| of the XPBD map over the last
-            window, relative to ``reference_force``.
-        """
-        m = self.model
-        ex = self.forces
-        ex._apply_targets(state, control)
-        state.particle_qd.zero_()
-        free = (m.fixed_mask_np[:, None] & np.array([1, 2, 4])) == 0
-        mass = m.node_mass_np[:, None]
+    def __init__(self, solver: SolverXPBD, control: Control):
+        self.solver, self.control = solver, control
+        m = solver.model
+        self.free = (m.fixed_mask_np[:, None] & np.array([1, 2, 4])) == 0
+        self.mass = m.node_mass_np[:, None]
+
+    def _r(self, state: State, dt: float) -> np.ndarray:
+        return self.solver._map_force(state, self.control, dt, self.free, self.mass)
+
+    def start(self, state: State, dt: float) -> tuple[float, float]:
+        s, m = self.solver, self.solver.model
         g = np.asarray(m.gravity, dtype=np.float64)
+        r_ext = np.where(self.free, s.compute_forces(state, self.control, elastic=False)
+                         .numpy() + self.mass * g, 0.0)
+        self.r0 = self._r(state, dt)
+        self.x_start = state.positions()
+        self.u_sum, self.u_mean = np.zeros_like(self.x_start), np.zeros_like(self.x_start)
+        self.r_sum, self.r_mean = np.zeros_like(self.x_start), self.r0.copy()
+        self.samples = 0
+        return tuple(float(np.max(np.linalg.norm(r, axis=1), initial=0.0))
+                     for r in (r_ext, self.r0))
 
-        dt = self.relax_cfl / self.cfl_safety * self.stable_dt(state)
-        probe_in, probe_out = self._relax_probes()
+    def sample(self, state: State, dt: float) -> tuple[float, float, float]:
+        x = state.positions()
+        r = self._r(state, dt)
+        u = np.where(self.free, x - self.x_start, 0.0)
+        self.u_sum += u
+        self.r_sum += r
+        self.samples += 1
+        k_u, m_u = float(np.sum(u * (self.r0 - r))), float(np.sum(self.mass * u * u))
+        return k_u, m_u, float(np.max(np.linalg.norm(r, axis=1)))
 
-        def residual(s):
-            return self._map_force(s, probe_in, probe_out, control, dt, free, mass)
-
-        r_ext = np.where(free, ex.compute_forces(state, control, elastic=False).numpy()
-                         + mass * g, 0.0)
-        r0 = residual(state)
-        peaks = [float(np.max(np.linalg.norm(r, axis=1), initial=0.0)) for r in (r_ext, r0)]
-        f_ref = max(peaks)
-        if peaks[1] <= tol * peaks[0] or f_ref == 0.0:
-            return RelaxResult(0, peaks[1] / f_ref if f_ref else 0.0, 0.0, True, f_ref, 0.0)
-        x_start = state.positions()
-        size = float(np.ptp(m.rest_positions_np, axis=0).max())
-        m_floor = float(m.node_mass_np.sum()) * (1e-7 * size) ** 2
-        u_sum, u_mean, samples = np.zeros_like(x_start), np.zeros_like(x_start), 0
-        r_sum, r_mean = np.zeros_like(x_start), r0.copy()
-        secants: list[float] = []
-        motion_prev = math.inf
-        cur, nxt = state, self.scratch_state()
-        alpha, omega, omega_u, omega_sec, time = 0.0, 0.0, 0.0, math.inf, 0.0
-        window_start, window_length, worst = 0.0, 0.0, 0.0
-        residual_now, motion, converged, steps, judged, m_u = 1.0, math.inf, False, 0, 0, 0.0
-        for steps in range(1, max_steps + 1):
-            self.step(cur, nxt, control, dt, damping=alpha)
-            cur, nxt = nxt, cur
-            time += dt
-            if steps % monitor_steps == 0:
-                x = cur.positions()
-                r = residual(cur)
-                u = np.where(free, x - x_start, 0.0)
-                u_sum += u
-                r_sum += r
-                samples += 1
-                k_u, m_u = float(np.sum(u * (r0 - r))), float(np.sum(mass * u * u))
-                residual_now = float(np.max(np.linalg.norm(r, axis=1))) / f_ref
-                worst = max(worst, residual_now)
-                if k_u > 0.0 and m_u > 0.0:
-                    omega_u = math.sqrt(k_u / m_u)
-                    omega = min(omega_u, omega_sec)
-                    alpha = min(2.0 * omega, 2.0 / dt)
-                if omega > 0.0 and time - window_start >= window_length:
-                    mean, mean_r = u_sum / samples, r_sum / samples
-                    d, d_r = mean - u_mean, r_mean - mean_r
-                    moved = float(np.sum(mass * d * d))
-                    u_mean, r_mean, samples = mean, mean_r, 0
-                    u_sum, r_sum = np.zeros_like(u_sum), np.zeros_like(r_sum)
-                    if window_length > 0.0:
-                        motion = math.sqrt(moved / max(m_u, m_floor))
-                        judged += 1
-                        if on_window is not None:
-                            on_window({"steps": steps, "time": time, "omega_u": omega_u,
-                                       "omega_secant": omega_sec, "residual": worst,
-                                       "motion": motion})
-                        ratio = motion / motion_prev
-                        left = motion * max(1.0, ratio / (1.0 - ratio)) if ratio < 1.0 else math.inf
-                        if left < tol and judged >= 2:
-                            converged, residual_now = True, worst
-                            break
-                        motion_prev = motion
-                        k_d = float(np.sum(d * d_r))
-                        if k_d > 0.0 and moved > 0.0:
-                            secants = (secants + [math.sqrt(k_d / moved)])[-self.relax_secants:]
-                            omega_sec = min(secants)
-                    window_start, window_length, worst = time, 1.0 / omega, 0.0
-            if steps % check_steps == 0:
-                self.check(cur, steps, time)
-            if steps % self.forces.dt_refresh_steps == 0:
-                # The substep follows the body as the explicit relaxation's does: walls that
-                # balloon under a load applied at once shorten it (the W'' term), and a
-                # substep fixed at the start state inverted elements at 19 kPa.
-                dt = self.relax_cfl / self.cfl_safety * self.stable_dt(cur)
-        if cur is not state:
-            state.assign(cur)
-        state.particle_qd.zero_()
-        self.check(state, steps, time)
-        return RelaxResult(steps, residual_now, motion, converged, f_ref, omega)
+    def window(self, state: State) -> tuple[float, float | None]:
+        mean, mean_r = self.u_sum / self.samples, self.r_sum / self.samples
+        d, d_r = mean - self.u_mean, self.r_mean - mean_r
+        moved = float(np.sum(self.mass * d * d))
+        self.u_mean, self.r_mean, self.samples = mean, mean_r, 0
+        self.u_sum, self.r_sum = np.zeros_like(self.u_sum), np.zeros_like(self.r_sum)
+        k_d = float(np.sum(d * d_r))
+        return moved, (math.sqrt(k_d / moved) if k_d > 0.0 and moved > 0.0 else None)

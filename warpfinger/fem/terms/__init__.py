@@ -1,0 +1,51 @@
+"""Energy terms of the discrete model, and the registry of their classes.
+
+A solver's potential is the sum of a list of terms (``warpfinger.fem.terms.base``); a new
+term is one new file plus one line in ``TERMS`` (docs/terms.md).
+"""
+
+from warpfinger.fem.terms.base import EnergyTerm, HessianBlocks, Loads
+from warpfinger.fem.terms.clamp import Clamp
+from warpfinger.fem.terms.contact import Contact
+from warpfinger.fem.terms.gravity import Gravity
+from warpfinger.fem.terms.point_load import PointLoad
+from warpfinger.fem.terms.pressure import FollowerPressure
+from warpfinger.fem.terms.substrate import Substrate
+from warpfinger.fem.terms.volumetric import VolumetricElement, VolumetricNodal
+from warpfinger.fem.terms.yeoh import YeohDeviatoric
+
+TERMS: dict[str, type[EnergyTerm]] = {
+    "yeoh": YeohDeviatoric,
+    "volumetric-element": VolumetricElement,
+    "volumetric-nodal": VolumetricNodal,
+    "pressure": FollowerPressure,
+    "gravity": Gravity,
+    "point-load": PointLoad,
+    "contact": Contact,
+    "substrate": Substrate,
+}
+"""Term class of each name (``EnergyTerm.name``)."""
+
+
+def model_terms(model, ref, family, *, contact=None, substrate=None) -> list[EnergyTerm]:
+    """The terms of ``model``: deviatoric Yeoh, the volumetric scheme of ``ref``, pressure
+    (if the model has cavity faces), gravity, the point load (if it has load nodes),
+    contact and substrate (if given: a ``ContactPenalty``, a ``SubstrateStrip``)."""
+    terms = [TERMS["yeoh"](family, ref),
+             TERMS["volumetric-nodal" if ref.nodal else "volumetric-element"](family, ref)]
+    if len(ref.faces):
+        terms.append(TERMS["pressure"](family, ref, model))
+    terms.append(TERMS["gravity"](family, model.node_mass_np, ref.gravity))
+    if model.load_node_count:
+        terms.append(TERMS["point-load"](family, model.load_nodes.numpy(),
+                                         model.load_weights.numpy().astype("float64"),
+                                         model.node_count, model))
+    if contact is not None:
+        terms.append(TERMS["contact"](family, contact, model))
+    if substrate is not None:
+        terms.append(TERMS["substrate"](family, substrate))
+    return terms
+
+
+__all__ = ["EnergyTerm", "HessianBlocks", "Loads", "Clamp", "TERMS", "model_terms",
+           *(c.__name__ for c in TERMS.values())]
