@@ -237,6 +237,5 @@ def test_auto_names_the_solver_it_used(monkeypatch, tmp_path, hidden):
                "--out", str(out)])
     assert rc == 0
     summary = json.loads((out / "summary.json").read_text())
-    expected = (f"superlu (SciPy, {linear.SUPERLU_ORDERING}, diagonal pivots)" if hidden
-                else "pardiso (MKL, mtype -2)")
+    expected = linear.LinearSuperLU().name if hidden else "pardiso (MKL, mtype -2)"
     assert summary["linear_solver"] == expected

@@ -312,10 +312,9 @@ def test_contact_term_on_two_blocks_in_touch():
     check_gradient(term, x, None, 1e-10, v)
     # The Gauss-Newton Hessian drops the distance's curvature; exact along a translation
     # of B along the normal (z), where every pair's distance changes linearly.
+    # (The pairs just beyond delta lie within one block: a rigid motion keeps them.)
     vz = np.zeros_like(x)
     vz[n_a:, 2] = 1.0
-    vz[s[~active]] = 0.0
-    vz[tri[~active].ravel()] = 0.0
     check_hessian(term, x, None, 1e-10, vz)
     # Force balance: the contact forces on A and B are equal and opposite.
     g = term.gradient(x)

@@ -14,9 +14,10 @@ import numpy as np
 
 __all__ = ["CaseFrame", "frame_eye", "look_basis", "EYE_DIRECTION", "EYE_MARGIN"]
 
-EYE_DIRECTION = (0.42, -0.82, 0.39)
+EYE_DIRECTION = (0.42, -0.82, -0.39)
 """From the look target toward the eye: in front of the x-z plane the finger bends in,
-turned toward the tip and raised a little, z up."""
+turned toward the tip and lowered a little (z up), so that the bottom face, which carries
+the sensor sites and the paper's points, faces the eye."""
 EYE_MARGIN = 1.1
 """The least distance that frames the box, times this."""
 

@@ -387,7 +387,10 @@ EYE_FOV_Y_DEG = 55.0
 EYE_MIN_ASPECT = 1.0
 """Narrowest width / height of a 3D panel the camera is framed for (the case tab's 3D
 panel is about 1.1 in a 16:9 window)."""
+
+
 def _eye_controls(frame: CaseFrame | None):
+    """An orbiting eye that opens on ``frame`` (None: rerun's own choice)."""
     import rerun.blueprint as rrb
 
     if frame is None:

@@ -77,7 +77,7 @@ class CaseRunner:
         self.substrate = SubstrateStrip.from_scene(self.model, scene)
         terms = device_terms(self.contact, self.substrate)
         self.solver = solver_class(scene.solver.kind)(self.model, scene.solver, terms=terms)
-        self.equilibrium = equilibrium_for(scene.solver, self.solver, contact=self.contact)
+        self.equilibrium = equilibrium_for(scene.solver, self.solver)
         self.static = getattr(self.equilibrium, "static", None)   # the Newton solver, if any
         self.node_mass = self.model.node_mass.numpy().astype(np.float64)
         self.gravity = np.asarray(scene.gravity.acceleration, dtype=np.float64)

@@ -128,7 +128,7 @@ def case_beam_check(case, clamp_length: float) -> dict:
     tip_angle = _angles(s, line, x[5:]) - _angles(s, settled, x[5:])
     pressure = np.asarray(case["pressure_pa"], np.float64).max()
     return {
-        "level_kpa": pressure / 1e3,
+        "level_kpa": float(pressure / 1e3),
         "frames": int(len(tip)),
         "peak_tip_z_mm": float(tip[hold] * 1e3),
         "peak_tip_x_mm": float(np.abs(disp[:, 5, 0]).max() * 1e3),

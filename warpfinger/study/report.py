@@ -359,11 +359,16 @@ def _beam_section(summary: dict) -> list[str]:
         out.append(f"| {name} | {_f(c['load_term_mm'], 3)} | {c['load_q_over_ei_per_m3']:.3g} | "
                    f"{_f(c['root_curvature_per_m'], 3)} / "
                    f"{_f(c['root_curvature_polynomial_per_m'], 3)} |")
+    cases = list(beam["cases"].values())
+    first, last = cases[0], cases[-1]
     out += ["", "The load term is the part of the tip the weighted sum misses (no deflection "
             "sensor sees a distributed load); the curvature at the clamp edge enters the tip "
             "through `integral (L_f - s) kappa ds` with the longest lever arm and has no sensor. "
-            "The theory is linear (small rotations): the larger levels show where its weights "
-            "stop describing the finger."]
+            "The theory is linear, for small rotations: from the lowest level to the highest the "
+            f"peak tip angle goes from {_f(first['peak_angle_deg'], 1)} to "
+            f"{_f(last['peak_angle_deg'], 1)} deg, and the beam weights' tip RMSE from "
+            f"{_f(first['fd_rmse_mm'], 3)} to {_f(last['fd_rmse_mm'], 3)} mm (R^2 "
+            f"{_f(first['fd_r2'])} to {_f(last['fd_r2'])})."]
     return out
 
 

@@ -31,12 +31,16 @@ class Equilibrium:
     converged: bool
 
 
-def equilibrium_for(config, solver, *, contact=None):
-    """The equilibrium method of ``config.equilibrium`` for ``solver``, built.
+def equilibrium_for(config, solver):
+    """The equilibrium method of ``config.equilibrium`` for ``solver``, built (Newton with
+    the solver's contact term, if it has one).
 
     Raises:
         WarpfingerError: ``newton`` asked of a solver it cannot stand in for.
     """
+    from warpfinger.fem.solvers.base import term_named
+
+    contact = term_named(solver.terms, "contact")
     method = getattr(config, "equilibrium", "auto")
     missing = solver.tangent_missing()
     if method == "auto":

@@ -10,12 +10,14 @@ at the end of the frame, which ends at t1 exactly.
 Within a frame a solver whose step is a stability limit (``follows_stable_dt``) has the
 estimate refreshed every ``interval`` steps: where it fell by more than ``dt_drift`` since
 the last refresh the interval halves (down to ``dt_refresh_min_steps``), else it doubles
-back (up to ``dt_refresh_steps``); and where it fell below the substep, the rest of the
-frame is re-planned in equal substeps below it. In 100 steps at dt about 1e-5 s even a
-strain rate of 100 /s changes an element's l_e / c_e by only about 10 %, inside the
-margin of the safety factor; a load applied at once deforms faster, which the halved
-interval follows (tests/test_solver_explicit.py). The substep never grows within a frame,
-so a frame whose estimate holds steps exactly as one planned once at its start.
+back (up to ``dt_refresh_steps``); and where it fell more than ``dt_drift`` below the
+substep, the rest of the frame is re-planned in equal substeps below it. A substep up to
+``dt_drift`` (5 %) above the estimate is still inside the safety factor's margin (0.75 of
+the estimated limit: at most 0.79 of it), and a frame whose estimate drifts by less steps
+exactly as one planned once at its start. In 100 steps at dt about 1e-5 s even a strain
+rate of 100 /s changes an element's l_e / c_e by only about 10 %, inside that margin; a
+load applied at once deforms faster, which the halved interval follows
+(tests/test_solver_explicit.py). The substep never grows within a frame.
 """
 
 from __future__ import annotations
@@ -53,6 +55,8 @@ class Stepper:
         the result (the two are swapped once per substep)."""
         s, control, on_load = self.solver, self.control, self.on_load
         t, span = self.time, end - self.time
+        if span <= 0.0:
+            return state, other
         follow = s.follows_stable_dt and not substeps
         if follow:
             estimate = s.stable_dt(state)
@@ -75,7 +79,7 @@ class Stepper:
                 s.check(state, self.step, t)
             if follow and left > 0 and since >= self.interval:
                 estimate, since = self._refresh(state, estimate), 0
-                if estimate < h:
+                if estimate < (1.0 - s.dt_drift) * h:
                     # The body stiffened faster than the frame's plan allowed for: the
                     # rest of the frame in equal substeps below the new estimate.
                     rest = end - t
