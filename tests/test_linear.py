@@ -116,7 +116,9 @@ def test_pardiso_keeps_its_analysis_while_the_pattern_holds():
     x_ref, kappa = dense_reference(A4, s, b)
     x = p.solve(b)
     assert np.linalg.norm((x - x_ref) / s) <= 2 * kappa * 80 * U * np.linalg.norm(x_ref / s)
-    p.release()
+    assert p.pt.any()
+    p.release()          # phase -1: MKL's handle is cleared
+    assert not p.pt.any()
 
 
 @needs_pardiso

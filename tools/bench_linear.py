@@ -52,9 +52,13 @@ def _solver(spec: str):
     return make_linear_solver(kind)
 
 
+LAYERS = []
+"""Extra scene overrides for every mesh (``--layers``)."""
+
+
 def _finger(h, kind="auto", extra=()):
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h}", f'solver.linear="{kind}"',
-                                   *extra])
+                                   *LAYERS, *extra])
     mesh = build_mesh(scene)
     return scene, mesh, build_model(scene, mesh)
 
@@ -228,8 +232,12 @@ def main(argv=None) -> int:
     ap.add_argument("--sweep-frames", type=int, default=5)
     ap.add_argument("--results", default=str(Path(tempfile.gettempdir())
                                              / "bench_linear.json"))
+    ap.add_argument("--layers", type=int, default=None,
+                    help="mesh.min_layers (default: the scene's)")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
+    if args.layers is not None:
+        LAYERS.append(f"mesh.min_layers={args.layers}")
     wp.config.quiet = True
     path = Path(args.results)
     res = json.loads(path.read_text()) if path.exists() else {}

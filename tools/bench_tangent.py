@@ -1,5 +1,9 @@
 """Times one Newton tangent assembly (SolverStatic.tangent_parts) on a finger mesh:
-the analytic Hessians of the energy terms against the complex-step assembly."""
+the analytic Hessians of the energy terms against the complex-step assembly.
+
+With ``--solve``: the settle and one pressure level solved with each tangent instead
+(contact as the scene sets it), their assembly seconds and how far the results differ.
+"""
 
 import argparse
 import time
@@ -7,6 +11,7 @@ import time
 import numpy as np
 import warp as wp
 
+from warpfinger.fem.contact import ContactPenalty
 from warpfinger.fem.model import build_model
 from warpfinger.fem.solvers.static import SolverStatic
 from warpfinger.geometry.mesher import build_mesh
@@ -18,12 +23,15 @@ def main():
     ap.add_argument("--set", action="append", default=[], help="scene override, as the CLI's")
     ap.add_argument("--repeat", type=int, default=3, help="timed calls per method (best kept)")
     ap.add_argument("--pressure-kpa", type=float, default=4.0)
+    ap.add_argument("--solve", action="store_true", help="time whole solves instead")
     args = ap.parse_args()
     wp.config.quiet = True
     wp.init()
     scene = load_scene("pneunet", args.set)
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
+    if args.solve:
+        return solves(scene, mesh, model, args.pressure_kpa * 1e3)
     solver = SolverStatic(model, scene.solver)
     x = mesh.points + 1e-5 * np.random.default_rng(0).standard_normal(mesh.points.shape)
     p = args.pressure_kpa * 1e3
@@ -38,6 +46,27 @@ def main():
             fn(x, p)
             times.append(time.perf_counter() - t0)
         print(f"{name:>13}: best {min(times):.3f} s, median {np.median(times):.3f} s")
+
+
+def solves(scene, mesh, model, pressure):
+    """Settle, then ``pressure`` [Pa] from it, with each tangent; prints the walls."""
+    final = {}
+    for name in ("analytic", "complex step"):
+        solver = SolverStatic(model, scene.solver,
+                              contact=ContactPenalty.from_config(model, scene.contact))
+        if name == "complex step":
+            solver.tangent_parts = solver.complex_step_tangent_parts
+        state, rest = model.state(), model.control()
+        loaded = model.control()
+        loaded.set_pressure(pressure)
+        for label, control, previous in (("settle", rest, None),
+                                          (f"{pressure:g} Pa", loaded, rest)):
+            r = solver.solve(state, control, tol=1e-8, previous=previous)
+            walls = ", ".join(f"{k} {v:.1f} s" for k, v in r.wall_s.items())
+            print(f"{name:>13} {label}: {r.iterations} its, {walls}")
+        final[name] = state.positions()
+    diff = np.abs(final["analytic"] - final["complex step"]).max()
+    print(f"max |x_analytic - x_complex| = {diff:.3g} m")
 
 
 if __name__ == "__main__":

@@ -214,7 +214,7 @@ def check_run(args, cases, solver, model, label, rows, t0, last: bool = False) -
             state.set_positions(x)
             solver.compute_forces(state, control)   # the contact lists follow the state
             estimate = solver.stable_dt(state) / solver.cfl_safety
-            elastic = estimate if solver.contact is None else _elastic_only(solver, state)
+            elastic = estimate if not solver.terms else _elastic_only(solver, state)
             w, _, mode = omega_max(solver, state, control, x, free, mass, args.eps)
             rho = (2.0 / w) / estimate
             delta = args.probe * mode
@@ -234,11 +234,7 @@ def check_run(args, cases, solver, model, label, rows, t0, last: bool = False) -
 
 def _elastic_only(solver, state) -> float:
     """The element estimate min l_e / c_e alone [s] (without the contact bound)."""
-    contact, solver.contact = solver.contact, None
-    try:
-        return solver.stable_dt(state) / solver.cfl_safety
-    finally:
-        solver.contact = contact
+    return solver.element_dt(state, solver.model.bulk)
 
 
 def write_md(args, meshes, rows, compared) -> None:

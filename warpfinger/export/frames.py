@@ -323,3 +323,33 @@ def colour_map(values: np.ndarray, scale: float, name: str = "viridis") -> np.nd
 def surface_displacement(frame: Frame, settled: np.ndarray) -> np.ndarray:
     """|x - x_settled| of every surface vertex [m], shape (V,)."""
     return np.linalg.norm(np.asarray(frame.surface_points, np.float64) - settled, axis=1)
+
+
+class SurfaceTrack:
+    """A case's surface frames as an exporter takes them, one by one.
+
+    Checks each frame's surface against the case's topology, keeps the settled surface
+    (the case's, or else the first frame's) and the box the case moved through, which the
+    exporters' cameras frame (:class:`warpfinger.export.camera.CaseFrame`).
+    """
+
+    def __init__(self, info: CaseInfo):
+        self.info = info
+        self.settled = (None if info.settled_surface is None
+                        else np.asarray(info.settled_surface, np.float64))
+        self.box = None
+
+    def take(self, frame: Frame) -> tuple[np.ndarray, np.ndarray]:
+        """(surface points, float32 (V, 3) [m]; displacement from settled, (V,) [m])."""
+        from warpfinger.export.camera import CaseFrame
+
+        pts = np.ascontiguousarray(frame.surface_points, dtype=np.float32)
+        if pts.shape != np.shape(self.info.surface_rest):
+            raise ExportError(f"case {self.info.name}: frame has {pts.shape} surface points, "
+                              f"the topology {np.shape(self.info.surface_rest)}")
+        if self.settled is None:
+            self.settled = pts.astype(np.float64)
+        if self.box is None:
+            self.box = CaseFrame.of(self.settled)
+        self.box.include(pts)
+        return pts, surface_displacement(frame, self.settled)

@@ -39,9 +39,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from warpfinger.export.frames import (CaseInfo, ExporterBase, ExportError, Frame, StrideFilter,
-                                      colour_map,
-                                      safe_name, sample_line, sensor_signals,
-                                      surface_displacement)
+                                      SurfaceTrack, colour_map, safe_name, sample_line,
+                                      sensor_signals)
 from warpfinger.run.atomic import atomic_path, publish_file
 from warpfinger.export.camera import CaseFrame, frame_eye
 
@@ -247,8 +246,8 @@ class ExporterRerun(ExporterBase):
         """Finish the open case (logs its whole tip path)."""
         if self._case is not None:
             self._case.finish()
-            if self._case.frame is not None:
-                self.frames[self._case.name] = self._case.frame
+            if self._case.track.box is not None:
+                self.frames[self._case.name] = self._case.track.box
         self._case = None
 
     def close(self) -> Path | None:
@@ -276,9 +275,7 @@ class _CaseLog:
 
         self.rec, self.info, self.root, self.name = rec, info, f"/{name}", name
         self.frames, self.tips, self.styled = 0, [], set()
-        self.settled = (None if info.settled_surface is None
-                        else np.asarray(info.settled_surface, np.float64))
-        self.frame: CaseFrame | None = None
+        self.track = SurfaceTrack(info)
         plots = f"{self.root}/plots"
         # Series names start with the case (the comparison tab overlays cases). The
         # paper's points 2-5 get their own entity; the blueprint hides the candidate sites.
@@ -303,17 +300,8 @@ class _CaseLog:
 
         info, rec, root = self.info, self.rec, self.root
         rec.set_time(TIMELINE, duration=float(frame.time))
-        pts = np.asarray(frame.surface_points, dtype=np.float32)
-        if pts.shape != np.shape(info.surface_rest):
-            raise ExportError(f"case {info.name}: frame has {pts.shape} surface points, "
-                              f"the topology {np.shape(info.surface_rest)}")
-        if self.settled is None:
-            self.settled = pts.astype(np.float64)
-        if self.frame is None:
-            self.frame = CaseFrame.of(self.settled)
-        self.frame.include(pts)
-        self.frame.include(np.asarray(frame.tip, np.float64)[None, :])
-        disp = surface_displacement(frame, self.settled)
+        pts, disp = self.track.take(frame)
+        self.track.box.include(np.asarray(frame.tip, np.float64)[None, :])
         rgb = (colour_map(disp, info.colour_scale()) * 255.0).astype(np.uint8)
         if self.frames == 0:
             rec.log(f"{root}/surface", rr.Mesh3D(

@@ -37,7 +37,7 @@ import numpy as np
 
 from warpfinger.export.camera import CaseFrame, frame_eye
 from warpfinger.export.frames import (CaseInfo, ExporterBase, ExportError, Frame, StrideFilter,
-                                      colour_map, sample_line, surface_displacement)
+                                      SurfaceTrack, colour_map, sample_line)
 
 USD_FORMATS = ("usdc", "usda")
 SENSOR_WIDTH_M = 2.0e-3
@@ -131,9 +131,7 @@ class _CaseStage:
         self.info, self.rate = info, float(rate)
         self.frame_count, self.last_code = 0, 0.0
         self.tips: list[np.ndarray] = []
-        self.box = None
-        self.settled = (None if info.settled_surface is None
-                        else np.asarray(info.settled_surface, np.float64))
+        self.track = SurfaceTrack(info)
         stage = Usd.Stage.CreateInMemory(f"{info.file_stem}.{usd_format}")
         self.stage = stage
         UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
@@ -206,16 +204,7 @@ class _CaseStage:
             raise ExportError(f"case {info.name}: frame at t = {frame.time} s does not "
                               "follow the previous one")
         tc = Usd.TimeCode(code)
-        pts = np.ascontiguousarray(frame.surface_points, dtype=np.float32)
-        if pts.shape != np.shape(info.surface_rest):
-            raise ExportError(f"case {info.name}: frame has {pts.shape} surface points, "
-                              f"the topology {np.shape(info.surface_rest)}")
-        if self.settled is None:
-            self.settled = pts.astype(np.float64)
-        if self.box is None:
-            self.box = CaseFrame.of(self.settled)
-        self.box.include(pts)
-        disp = surface_displacement(frame, self.settled)
+        pts, disp = self.track.take(frame)
         self.mesh.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(pts), tc)
         self.mesh.GetExtentAttr().Set(_extent(pts), tc)
         self.disp.Set(
@@ -246,8 +235,8 @@ class _CaseStage:
         self.path.CreateCurveVertexCountsAttr(Vt.IntArray([len(path)]))
         self.path.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(path))
         self.path.CreateExtentAttr(_extent(path, pad=0.5 * PATH_WIDTH_M))
-        self.box.include(path)
-        _camera(self.stage, self.box)
+        self.track.box.include(path)
+        _camera(self.stage, self.track.box)
 
 
 def _camera(stage, box: CaseFrame):

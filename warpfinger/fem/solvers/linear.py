@@ -65,7 +65,8 @@ class LinearSolver:
         """Order and factor symbolically for the pattern of ``A`` (n x n, symmetric)."""
 
     def factor(self, A: sp.spmatrix) -> None:
-        """Factor ``A`` numerically (re-analysing if its pattern is new).
+        """Factor ``A`` (n x n, symmetric but for rounding) numerically, re-analysing if
+        its pattern is new.
 
         Raises:
             SingularSystem: on a zero pivot.
@@ -169,6 +170,14 @@ def _canonical(A) -> sp.csr_matrix:
     return A
 
 
+def _merge(a, b):
+    """Sorted union of the sorted unique key arrays a and b (a stable sort of two sorted
+    runs is a linear merge, where ``np.union1d`` sorts from scratch)."""
+    out = np.concatenate([a, b])
+    out.sort(kind="stable")
+    return out[np.concatenate([[True], out[1:] != out[:-1]])]
+
+
 def _release_handle(call, pt, mtype, iparm):
     """Phase -1 (release all memory) of the handle ``pt``; safe to call twice."""
     if not pt.any():
@@ -245,7 +254,7 @@ class LinearPardiso(LinearSolver):
         p[:] = 0
         p[0] = 1          # the values below, not the defaults
         p[1] = 2          # nested dissection (METIS) ordering
-        p[7] = 2          # up to two iterative refinement steps
+        p[7] = 0          # iterative refinement only after perturbed pivots (two steps)
         p[9] = 8 if self.mtype == -2 else 13    # pivot perturbation 10^-p
         p[10] = 0 if self.mtype == -2 else 1    # scaling (nonsymmetric only: we scale)
         p[12] = 0 if self.mtype == -2 else 1    # weighted matching (nonsymmetric only)
@@ -311,9 +320,9 @@ class LinearPardiso(LinearSolver):
             if np.all(old[pos] == keys):
                 place = pos
         if place is None:
-            union = np.union1d(keys, diag_keys)
+            union = _merge(keys, diag_keys)
             if self._pattern is not None and self._pattern[0].shape[0] == n + 1:
-                grown = np.union1d(union, self._pattern[2])
+                grown = _merge(union, self._pattern[2])
                 if len(grown) <= 1.25 * len(union):  # contact pairs come and go
                     union = grown
             self._analyse_keys(union, n)

@@ -244,9 +244,10 @@ class SolverStatic:
     def energy(self, x: np.ndarray, pressure, f_const) -> float:
         """Total potential Pi(x) [J] whose negative gradient is ``residual`` (closed cavities).
 
-        Pi = sum_e V_e W_dev(F_e) (edge scheme: sum_k V_k W_dev(F_k)) + volumetric + (p / 6) sum_faces x0 . (x1 x x2)
-        - sum_a f_a . x_a (+ contact), the pressure term being -p times the cavity volume
-        (faces wound into the cavity).
+        Pi = sum_e V_e W_dev(F_e) (edge scheme: sum_k V_k W_dev(F_k)) + volumetric
+        + (p / 6) sum_faces x0 . (x1 x x2) - sum_a f_a . x_a (+ contact), the pressure term
+        being -p times the cavity volume (faces wound into the cavity): the sum of the
+        nonlinear terms' energies less the constant force's work on the free components.
         """
         loads = self._at(pressure)
         total = sum(term.energy(x, loads) for term in self._nonlinear())
@@ -289,14 +290,10 @@ class SolverStatic:
         scheme, the nodes around one edge) only; the second-ring coupling of the nodal
         volume stays factored, for the augmented solve. The sum of the terms' analytic
         Hessians (``warpfinger.fem.terms``, ``warpfinger.fem.assembly``); the pressure
-        term's only where a pressure is nonzero.
+        term's blocks are there at zero pressure too, so the pattern stays one.
         """
         loads = self._at(pressure)
-        parts = []
-        for term in self._nonlinear():
-            if term.name == "pressure" and not np.any(term.face_pressure(loads) != 0.0):
-                continue
-            parts.append(term.hessian(x, loads))
+        parts = [term.hessian(x, loads) for term in self._nonlinear()]
         K, low_rank = self._assembler.assemble(parts)
         return K, (None if low_rank is None else low_rank[0])
 
@@ -582,8 +579,8 @@ class SolverStatic:
         Anal. 35:508). Where the energy's backtracking finds no decrease (near convergence
         the decrease of a step falls below the float64 resolution of Pi; touching pairs
         that come and go put kinks in it) the step is taken if it lowers max |r| (without
-        it mu is driven up by every failed search: VALIDATION.md). It descends to stable equilibria (local
-        minima of Pi).
+        it mu is driven up by every failed search: VALIDATION.md). It descends to stable
+        equilibria (local minima of Pi).
         """
         free = self.free
         m_free = np.repeat(self.mass, 3)[free]

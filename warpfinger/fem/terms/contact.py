@@ -121,8 +121,8 @@ class Contact(EnergyTerm):
         """Largest alpha <= 1 that moves no surface vertex through its nearest triangle.
 
         A penalty acts only inside the contact thickness, so one Newton step can carry a
-        wall through its neighbour (VALIDATION.md). For each surface vertex s and the nearest admissible triangle
-        within reach of the step (at distance d_s, closest point c = sum w_i x_i), the
+        wall through its neighbour (VALIDATION.md). For each surface vertex s and the
+        nearest admissible triangle within reach of the step (at distance d_s, closest point c = sum w_i x_i), the
         step moves s toward c by m_s = -(dx_s - sum w_i dx_i) . (x_s - c) / d_s;
         alpha m_s <= 0.9 d_s keeps s on its side of that triangle. (Not a full continuous
         collision check: a triangle farther than the nearest one could be crossed by a
