@@ -15,19 +15,18 @@ import pytest
 import scipy.sparse as sp
 import warp as wp
 
+# Imported before any test captures stderr: ``simulate``'s default progress stream is
+# bound when the module is first imported.
+import warpfinger.run.simulate  # noqa: F401
 from warpfinger.cli import main
 from warpfinger.errors import SceneError
 from warpfinger.fem.contact import ContactPenalty
 from warpfinger.fem.model import build_model
 from warpfinger.fem.solvers import linear
-from warpfinger.fem.solvers.linear import (LinearSolverError, SingularSystem,
-                                           make_linear_solver)
+from warpfinger.fem.solvers.linear import LinearSolverError, SingularSystem, make_linear_solver
 from warpfinger.fem.solvers.static import SolverStatic
 from warpfinger.geometry.mesher import build_mesh
 from warpfinger.scene import load_scene
-# Imported before any test captures stderr: ``simulate``'s default progress stream is
-# bound when the module is first imported.
-import warpfinger.run.simulate  # noqa: F401,E402
 
 wp.init()
 
@@ -85,6 +84,15 @@ def test_quasi_definite_solve_matches_dense(kind):
     assert linear.backward_error(A, x, b) <= 10.0 * A.shape[0] * U
 
 
+def assert_solves(solver, M, s, b):
+    """The last factored M's solution matches the dense reference (forward error at most
+    2 kappa n u in the scaled variables, both solves backward stable)."""
+    x_ref, kappa = dense_reference(M, s, b)
+    x = solver.solve(b)
+    err = np.linalg.norm((x - x_ref) / s)
+    assert err <= 2.0 * kappa * M.shape[0] * U * np.linalg.norm(x_ref / s)
+
+
 @needs_pardiso
 def test_pardiso_keeps_its_analysis_while_the_pattern_holds():
     A, s = quasi_definite()
@@ -96,6 +104,8 @@ def test_pardiso_keeps_its_analysis_while_the_pattern_holds():
     # New values on the same pattern (a Newton iteration, a shifted retry): no analysis.
     A2 = A + sp.diags(np.r_[np.full(60, 5.0), np.zeros(20)])
     p.factor(A2)
+    assert p.analyses == 1
+    assert_solves(p, A2, s, b)
     # A pattern inside the analysed one (entries dropped, e.g. a contact pair gone).
     coo = A2.tocoo()
     drop = (coo.row != coo.col) & (coo.row < 60) & (coo.col < 60) & (
@@ -103,19 +113,30 @@ def test_pardiso_keeps_its_analysis_while_the_pattern_holds():
     A3 = sp.csr_matrix((coo.data[~drop], (coo.row[~drop], coo.col[~drop])), shape=A.shape)
     p.factor(A3)
     assert p.analyses == 1
-    for M in (A3,):
-        x_ref, kappa = dense_reference(M, s, b)
-        x = p.solve(b)
-        assert np.linalg.norm((x - x_ref) / s) <= 2 * kappa * 80 * U * np.linalg.norm(x_ref / s)
+    assert_solves(p, A3, s, b)
     # An entry outside the pattern (a new contact pair): analysed again, still right.
     A4 = A.tolil()
     A4[0, 59] = A4[59, 0] = 1.0
     A4 = A4.tocsr()
     p.factor(A4)
     assert p.analyses == 2
-    x_ref, kappa = dense_reference(A4, s, b)
-    x = p.solve(b)
-    assert np.linalg.norm((x - x_ref) / s) <= 2 * kappa * 80 * U * np.linalg.norm(x_ref / s)
+    assert_solves(p, A4, s, b)
+    # With the unknowns' groups, a new analysis also covers the blocks from each end of
+    # a new pair to the other end's neighbours (where contact spreads next).
+    groups = np.arange(80) // 2
+    A5 = A4.tolil()
+    A5[0, 57] = A5[57, 0] = 1.0                 # (0, 57): a new pair
+    A5 = A5.tocsr()
+    p.factor(A5, groups=groups)
+    assert p.analyses == 3
+    k = next(j for j in A.indices[A.indptr[0]:A.indptr[1]]
+             if j // 2 not in (0, 28) and A5[j, 57] == 0)
+    A6 = A5.tolil()
+    A6[k, 57] = A6[57, k] = 1.0                 # 0's neighbour k to 57: covered
+    A6 = A6.tocsr()
+    p.factor(A6, groups=groups)
+    assert p.analyses == 3
+    assert_solves(p, A6, s, b)
     assert p.pt.any()
     p.release()          # phase -1: MKL's handle is cleared
     assert not p.pt.any()
@@ -132,9 +153,7 @@ def test_pardiso_solves_a_nonsymmetric_matrix_in_full():
     p = make_linear_solver("pardiso")
     p.factor(A)
     assert p.name == "pardiso (MKL, mtype 11)"
-    x_ref, kappa = dense_reference(A, s, b)
-    x = p.solve(b)
-    assert np.linalg.norm((x - x_ref) / s) <= 2 * kappa * 80 * U * np.linalg.norm(x_ref / s)
+    assert_solves(p, A, s, b)
 
 
 @pytest.mark.parametrize("kind", ["superlu", pytest.param("pardiso", marks=needs_pardiso)])

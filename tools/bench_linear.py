@@ -25,14 +25,17 @@ from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
-import warp as wp
-
 import validation_md
+import warp as wp
 
 from warpfinger.fem.contact import ContactPenalty
 from warpfinger.fem.model import build_model
-from warpfinger.fem.solvers.linear import (LinearPardiso, LinearSuperLU, backward_error,
-                                           make_linear_solver)
+from warpfinger.fem.solvers.linear import (
+    LinearPardiso,
+    LinearSuperLU,
+    backward_error,
+    make_linear_solver,
+)
 from warpfinger.fem.solvers.static import SolverStatic
 from warpfinger.geometry.mesher import build_mesh
 from warpfinger.run.cases import plan_cases
@@ -44,8 +47,12 @@ SWEEP_KPA = 10.0
 
 
 def _solver(spec: str):
-    """``pardiso``, ``superlu`` or ``superlu:ORDERING[:sym]`` -> a LinearSolver."""
+    """``pardiso[:nospread]``, ``superlu`` or ``superlu:ORDERING[:sym]`` -> a LinearSolver."""
     kind, _, rest = spec.partition(":")
+    if kind == "pardiso" and rest == "nospread":
+        solver = LinearPardiso()
+        solver.spread = False
+        return solver
     if kind == "superlu" and rest:
         ordering, _, sym = rest.partition(":")
         return LinearSuperLU(ordering, symmetric_mode=sym == "sym")
@@ -100,8 +107,8 @@ def part_systems(h) -> dict:
     for spec in ("superlu:COLAMD", "superlu:COLAMD:sym", "superlu:MMD_AT_PLUS_A",
                  "superlu:MMD_AT_PLUS_A:sym"):
         s = _solver(spec)
-        _, t_fac = _timed(lambda: s.factor(A))
-        xs, t_sol = _timed(lambda: s.solve(b), repeat=3)
+        _, t_fac = _timed(lambda s=s: s.factor(A))
+        xs, t_sol = _timed(lambda s=s: s.solve(b), repeat=3)
         out["solvers"][spec] = {"factor_s": t_fac, "solve_s": t_sol,
                                 "factor_nnz": int(s._lu.L.nnz + s._lu.U.nnz),
                                 "backward_error": backward_error(A, xs, b),
@@ -149,7 +156,8 @@ def part_sweep(h, spec, frames) -> dict:
            "equilibrium": stats["equilibrium"], "complete": bool(arrays["complete"]),
            "failure": None if result["failure"] is None else str(result["failure"]),
            "final_tip_mm": (disp * 1e3).tolist(),
-           "analyses": getattr(runner.static.linear, "analyses", None)}
+           "analyses": getattr(runner.static.linear, "analyses", None),
+           "factor_nnz": getattr(runner.static.linear, "factor_nonzeros", None)}
     print(out, flush=True)
     return out
 
@@ -172,18 +180,18 @@ def _fmt(v, nd=2):
 
 def render(res: dict) -> str:
     m = res.get("machine", {})
-    lines = [f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores, Python "
+    lines = [(f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores, Python "
              f"{m.get('python', '?')}; MKL pinned to one thread. Load average (1 min) over "
              f"the runs: {', '.join(f'{x:.1f}' for x in res.get('loads', []))} "
-             "(other work ran on the machine, the other core busy: times are upper bounds).",
-             "", "Command: `python tools/bench_linear.py` (parts `--part systems`, `settle`, "
-             "`sweep`; see its docstring).", ""]
+             "(other work ran on the machine, the other core busy: times are upper bounds)."),
+             "", ("Command: `python tools/bench_linear.py` (parts `--part systems`, `settle`, "
+             "`sweep`; see its docstring)."), ""]
     if res.get("systems"):
-        lines += ["Rest-shape augmented system of the finger (first Newton system of the "
+        lines += [("Rest-shape augmented system of the finger (first Newton system of the "
                   "settle; `n` unknowns, nonzeros of the full matrix); times in seconds, "
-                  "factorisation and solve the median of three for PARDISO:", "",
-                  "| h [mm] | tets | n | nnz | solver | analyse | factor | solve | "
-                  "nnz(factor) | backward error |", "|---|---|---|---|---|---|---|---|---|---|"]
+                  "factorisation and solve the median of three for PARDISO:"), "",
+                  ("| h [mm] | tets | n | nnz | solver | analyse | factor | solve | "
+                  "nnz(factor) | backward error |"), "|---|---|---|---|---|---|---|---|---|---|"]
         for sysm in sorted(res["systems"].values(), key=lambda s: -s["h_mm"]):
             for name, s in sysm["solvers"].items():
                 lines.append(f"| {sysm['h_mm']:g} | {sysm['tets']} | {sysm['n']} | "
@@ -192,10 +200,10 @@ def render(res: dict) -> str:
                              f"{s['factor_nnz']} | {s['backward_error']:.1e} |")
         lines.append("")
     if res.get("settle"):
-        lines += ["Settle under gravity from the rest shape (`SolverStatic.solve`, "
-                  "tol 1e-4 as a run uses):", "",
-                  "| h [mm] | tets | solver | wall [s] | Newton iterations | assembly [s] | "
-                  "linear solves [s] | residuals [s] | analyses |",
+        lines += [("Settle under gravity from the rest shape (`SolverStatic.solve`, "
+                  "tol 1e-4 as a run uses):"), "",
+                  ("| h [mm] | tets | solver | wall [s] | Newton iterations | assembly [s] | "
+                  "linear solves [s] | residuals [s] | analyses |"),
                   "|---|---|---|---|---|---|---|---|---|"]
         for s in res["settle"].values():
             p = s["parts_s"]
@@ -204,14 +212,15 @@ def render(res: dict) -> str:
                          f"{p['residual']:.1f} | {s['analyses'] or '-'} |")
         lines.append("")
     if res.get("sweep"):
-        lines += [f"Quasi-static 0 -> {SWEEP_KPA:g} kPa ramp after the settle (CaseRunner, "
-                  "one Newton solve per frame along the load path):", "",
-                  "| h [mm] | tets | solver | frames | settle [s] | sweep [s] | "
-                  "Newton iterations | final tip x, z [mm] | analyses |",
+        lines += [(f"Quasi-static 0 -> {SWEEP_KPA:g} kPa ramp after the settle (CaseRunner, "
+                  "one Newton solve per frame along the load path):"), "",
+                  ("| h [mm] | tets | solver | frames | settle [s] | sweep [s] | "
+                  "Newton iterations | final tip x, z [mm] | analyses |"),
                   "|---|---|---|---|---|---|---|---|---|"]
         for s in res["sweep"].values():
             tip = s["final_tip_mm"]
-            lines.append(f"| {s['h_mm']:g} | {s['tets']} | {s['name']} | {s['frames']} | "
+            label = s["name"] + (", no spread" if s["solver"].endswith("nospread") else "")
+            lines.append(f"| {s['h_mm']:g} | {s['tets']} | {label} | {s['frames']} | "
                          f"{s['settle_s']:.1f} | {s['sweep_s']:.1f} | "
                          f"{s['newton_iterations']} | {tip[0]:+.3f}, {tip[2]:+.3f} | "
                          f"{s['analyses'] or '-'} |")

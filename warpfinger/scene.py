@@ -469,6 +469,23 @@ class SolverConfig:
     19 kPa pressurise / hold / release of the coarse finger the tip is 8.8 % of its peak
     off the explicit run at 0.5 and within 3 % at every frame from 0.25 down,
     BENCHMARKS.md)."""
+    integrator: str = _key("integrator", str, rule=choice("bdf2", "backward-euler"),
+                           default="bdf2")
+    """Implicit solver (``kind = "implicit"``): ``bdf2`` (second order; its first step, and
+    the first after the history breaks, is backward Euler) or ``backward-euler`` (first
+    order, more numerical damping); ``warpfinger.fem.solvers.implicit``."""
+    implicit_dt: float = _key("implicit_dt_ms", scale=MM, rule=POSITIVE, default=5.0e-3)
+    """Implicit solver: the time step h [s] it starts with and grows back to; it is halved
+    where a Newton solve fails or an element would invert, and a frame's substeps never
+    cross the frame's end."""
+    newton_tol: float = _key("newton_tol", rule=POSITIVE, default=1.0e-6)
+    """Implicit solver: a step's Newton solve has converged when the largest nodal
+    out-of-balance force of the incremental potential, over free components, is below this
+    fraction of the reference force (the larger of the largest external nodal load and
+    the largest out-of-balance force at the step's predictor) [-]."""
+    newton_max_iterations: int = _key("newton_max_iterations", int, rule=AT_LEAST_ONE,
+                                      default=25)
+    """Implicit solver: Newton iterations of one step before the step is halved."""
 
     def check(self, s="solver"):
         if self.kind == "xpbd" and self.deviatoric == "edge":

@@ -43,9 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     _register_mesh(sub)
 
     # Sub-commands that live in their own modules; each has ``register(subparsers)``.
-    from warpfinger.cli import export, reproduce, simulate, sweep
+    from warpfinger.cli import design, export, reproduce, simulate, sweep
 
-    for module in (simulate, export, sweep, reproduce):
+    for module in (simulate, export, sweep, reproduce, design):
         module.register(sub)
     return parser
 

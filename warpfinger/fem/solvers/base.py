@@ -132,6 +132,10 @@ class Solver:
     """Shortest interval: where the estimate fell by more than ``dt_drift`` since the last
     one, the interval halves, down to this; otherwise it doubles back."""
     dt_drift: float = 0.05
+    load_fraction: float = 0.5
+    """Where in a substep of length h the stepping loop sets the loads: at t + load_fraction
+    h (the midpoint for the explicit solvers; 1, the step's end, for implicit methods,
+    which balance forces there)."""
     relax_cfl: float = 0.5
     """Relaxation step as a fraction of ``stable_dt / cfl_safety`` (see subclasses)."""
     relax_max_steps: int = 500_000

@@ -64,9 +64,15 @@ class LinearSolver:
     def analyse(self, A: sp.spmatrix) -> None:
         """Order and factor symbolically for the pattern of ``A`` (n x n, symmetric)."""
 
-    def factor(self, A: sp.spmatrix) -> None:
+    def factor(self, A: sp.spmatrix, groups: np.ndarray | None = None) -> None:
         """Factor ``A`` (n x n, symmetric but for rounding) numerically, re-analysing if
         its pattern is new.
+
+        Args:
+            A: The matrix.
+            groups: Optional group (n,) of each unknown (its node): a new analysis then
+                also covers the blocks between the neighbours of the groups that new
+                entries couple (see :meth:`LinearPardiso.factor`).
 
         Raises:
             SingularSystem: on a zero pivot.
@@ -131,7 +137,7 @@ class LinearSuperLU(LinearSolver):
                      ", diagonal pivots)")
         self._lu = self._A = None
 
-    def factor(self, A):
+    def factor(self, A, groups=None):
         import scipy.sparse.linalg as spla
 
         self._A = A.tocsr()
@@ -178,6 +184,33 @@ def _merge(a, b):
     return out[np.concatenate([[True], out[1:] != out[:-1]])]
 
 
+def _spread(new, keys, n, groups, upper):
+    """Keys of the blocks that couple a group of each new entry to the neighbours of the
+    other: where a contact pair spreads next (the vertex sliding onto a neighbouring
+    triangle, its neighbours touching the same one), so that pairs appearing one by one
+    do not each cost an analysis."""
+    groups = np.asarray(groups, dtype=np.int64)
+    g = int(groups.max()) + 1
+    rows, cols = np.divmod(keys, n)
+    adj = sp.csr_matrix((np.ones(len(keys)), (groups[rows], groups[cols])), shape=(g, g))
+    adj = ((adj + adj.T) != 0).astype(np.float64)
+    nr, nc = np.divmod(new, n)
+    fresh = sp.csr_matrix((np.ones(len(new)), (groups[nr], groups[nc])), shape=(g, g))
+    fresh = ((fresh + fresh.T) != 0).astype(np.float64)
+    pairs = (adj @ fresh + fresh @ adj).tocoo()
+    order = np.argsort(groups, kind="stable")
+    start = np.searchsorted(groups[order], np.arange(g + 1))
+    width = int(np.diff(start).max())
+    members = np.full((g, width), -1, dtype=np.int64)
+    members[groups[order], np.arange(n) - start[groups[order]]] = order
+    r = np.repeat(members[pairs.row], width, axis=1).ravel()
+    c = np.tile(members[pairs.col], (1, width)).ravel()
+    keep = (r >= 0) & (c >= 0)
+    if upper:
+        keep &= r <= c
+    return np.unique(r[keep] * n + c[keep])
+
+
 def _release_handle(call, pt, mtype, iparm):
     """Phase -1 (release all memory) of the handle ``pt``; safe to call twice."""
     if not pt.any():
@@ -207,12 +240,17 @@ class LinearPardiso(LinearSolver):
     (follower pressure on an open surface) goes to mtype 11 on the full pattern instead.
     A pattern contained in the analysed one reuses the analysis (its missing entries are
     zeros); a new one is analysed on the union with the old, so that contact pairs that
-    come and go do not re-analyse each time.
+    come and go do not re-analyse each time, and (given the unknowns' ``groups``, their
+    nodes) with the blocks from each end of a new pair to the other end's neighbours,
+    where contact spreads next (BENCHMARKS.md counts the analyses of a sweep).
 
     Args:
         threads: MKL threads of this process (1 by default: case workers run side by side,
             one per core).
     """
+
+    spread: bool = True
+    """Whether a new analysis covers the neighbours of new pairs (with ``groups``)."""
 
     def __init__(self, threads: int = 1):
         try:
@@ -228,7 +266,7 @@ class LinearPardiso(LinearSolver):
         self.mtype = -2
         self.pt = np.zeros(64, dtype=np.int64)
         self.iparm = np.zeros(64, dtype=np.int32)
-        self._pattern = None      # (indptr, indices) of the analysed (upper) pattern
+        self._pattern = None      # (indptr, indices, keys, rows) of the analysed pattern
         self._map = None          # (full A indptr, indices, take, place, diag positions)
         self._A = None
         self.analyses = 0
@@ -256,7 +294,7 @@ class LinearPardiso(LinearSolver):
         p[1] = 2          # nested dissection (METIS) ordering
         p[7] = 0          # iterative refinement only after perturbed pivots (two steps)
         p[9] = 8 if self.mtype == -2 else 13    # pivot perturbation 10^-p
-        p[10] = 0 if self.mtype == -2 else 1    # scaling (nonsymmetric only: we scale)
+        p[10] = 0 if self.mtype == -2 else 1    # MKL's scaling (symmetric: S A S here)
         p[12] = 0 if self.mtype == -2 else 1    # weighted matching (nonsymmetric only)
         p[17] = -1        # report the factor's nonzeros
         p[34] = 1         # zero-based indices
@@ -307,7 +345,7 @@ class LinearPardiso(LinearSolver):
         keep = coo.row <= coo.col if self.mtype == -2 else np.ones(coo.nnz, dtype=bool)
         return coo, np.flatnonzero(keep)
 
-    def _build_map(self, A):
+    def _build_map(self, A, groups=None):
         """Where each entry of A goes in the analysed pattern (analysing anew if needed)."""
         n = A.shape[0]
         coo, take = self._target(A)
@@ -321,6 +359,9 @@ class LinearPardiso(LinearSolver):
                 place = pos
         if place is None:
             union = _merge(keys, diag_keys)
+            if groups is not None and self._pattern is not None and self.spread:
+                new = np.setdiff1d(keys, self._pattern[2], assume_unique=True)
+                union = _merge(union, _spread(new, keys, n, groups, self.mtype == -2))
             if self._pattern is not None and self._pattern[0].shape[0] == n + 1:
                 grown = _merge(union, self._pattern[2])
                 if len(grown) <= 1.25 * len(union):  # contact pairs come and go
@@ -351,14 +392,14 @@ class LinearPardiso(LinearSolver):
 
     # --- factor and solve ---------------------------------------------------------------
 
-    def factor(self, A):
+    def factor(self, A, groups=None):
         A = _canonical(A)
         mtype = -2 if self._is_symmetric(A) else 11
         if mtype != self.mtype:
             self.mtype, self._pattern, self._map = mtype, None, None
         m = self._map
         if m is None or not (np.array_equal(m[0], A.indptr) and np.array_equal(m[1], A.indices)):
-            self._build_map(A)
+            self._build_map(A, groups)
             m = self._map
         _, _, take, place, diag_pos = m
         values = np.zeros(len(self._pattern[2]))

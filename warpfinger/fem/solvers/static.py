@@ -65,7 +65,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from warpfinger.fem.assembly import Assembler, block_indices
 from warpfinger.fem.model import Model, State, Control
@@ -220,6 +219,7 @@ class SolverStatic:
         """Solves that passed a limit point by pseudo-transient continuation."""
         self.linear = make_linear_solver(getattr(config, "linear", "auto"))
         """Sparse direct solver of the Newton systems (its ``name`` goes in the records)."""
+        self._nodes = None  # node of each unknown of the Newton system (_unknown_nodes)
 
     # --- residual and tangent ----------------------------------------------------------
 
@@ -672,13 +672,22 @@ class SolverStatic:
         for mu in (0.0, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0):
             A_mu = A + sp.diags(np.concatenate([mu * diag, pad])) if mu else A
             try:
-                self.linear.factor(A_mu)
+                self.linear.factor(A_mu, groups=self._unknown_nodes(A.shape[0]))
                 d = self.linear.solve(rhs)[: len(r)]
             except SingularSystem:
                 continue
             if np.dot(r, d) > 0.0:
                 return d
         return None
+
+    def _unknown_nodes(self, n):
+        """Node of each of the n unknowns of a Newton system (the free components, then
+        one group per nodal volume multiplier), for the linear solver's analysis."""
+        if self._nodes is None or len(self._nodes) != n:
+            nodes = np.flatnonzero(self.free) // 3
+            self._nodes = np.concatenate([nodes, nodes.max(initial=-1) + 1
+                                          + np.arange(n - len(nodes))])
+        return self._nodes
 
     def _store(self, state: State, x: np.ndarray) -> None:
         state.set_positions(x)

@@ -4,7 +4,8 @@
 through :class:`Stepper`. A frame from t0 to t1 is taken in equal substeps: ``substeps``
 when the caller gives them, else ``solver.frame_substeps`` (the explicit solver: the fewest
 below its stable-step estimate at t0). Before each substep the loads are set at its
-midpoint (``on_load(t, control)``); the solver's ``check`` runs every ``check_steps`` and
+midpoint (``on_load(t, control)``; at ``solver.load_fraction`` of it, the end for implicit
+solvers); the solver's ``check`` runs every ``check_steps`` and
 at the end of the frame, which ends at t1 exactly.
 
 Within a frame a solver whose step is a stability limit (``follows_stable_dt``) has the
@@ -68,7 +69,7 @@ class Stepper:
         since = 0
         while left > 0:
             if on_load is not None:
-                on_load(t + 0.5 * h, control)
+                on_load(t + s.load_fraction * h, control)
             s.step(state, other, control, h)
             state, other = other, state
             self.step += 1

@@ -8,6 +8,7 @@ from warpfinger.fem.terms.base import EnergyTerm, HessianBlocks, Loads
 from warpfinger.fem.terms.clamp import Clamp
 from warpfinger.fem.terms.contact import Contact
 from warpfinger.fem.terms.gravity import Gravity
+from warpfinger.fem.terms.inertia import Inertia
 from warpfinger.fem.terms.point_load import PointLoad
 from warpfinger.fem.terms.pressure import FollowerPressure
 from warpfinger.fem.terms.substrate import Substrate
@@ -23,6 +24,7 @@ TERMS: dict[str, type[EnergyTerm]] = {
     "point-load": PointLoad,
     "contact": Contact,
     "substrate": Substrate,
+    "inertia": Inertia,
 }
 """Term class of each name (``EnergyTerm.name``)."""
 

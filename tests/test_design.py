@@ -1,0 +1,215 @@
+"""``warpfinger design``: a 2 x 2 study of wall thickness and bottom layer on the coarse mesh
+with tiny schedules, run in this process (the reference, a module fixture) and on a
+2-worker LocalCluster, also with a worker lost mid-design; resuming; bad input."""
+
+import csv
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from warpfinger.cli import main
+from warpfinger.run.runs import load_run
+from warpfinger.study import design as design_module
+from warpfinger.study.design import (FAULT_ENV, DesignError, base_tables, check_versions,
+                                     latin_hypercube, parse_vary)
+
+# Coarse mesh (1,302-1,554 nodes), 2 levels of 0.025 s and a 0.03 s random schedule at
+# 400 frames/s (the sweep needs 10 frames a case): seconds a design, the plumbing not
+# the physics.
+TINY = ["--set", "mesh.min_layers=1", "--max-size-mm", "8",
+        "--set", "pressure.levels_kpa=[4.0, 10.0]", "--set", "pressure.ramp_s=0.01",
+        "--set", "pressure.hold_s=0.005", "--set", "pressure.release_s=0.01",
+        "--set", "pressure.random.duration_s=0.03", "--set", "pressure.random.step_min_s=0.01",
+        "--set", "pressure.random.step_max_s=0.015", "--set", "pressure.random.ramp_s=0.005",
+        "--set", "output.frame_rate_hz=400", "--max-sensors", "2", "--no-dashboard"]
+GRID = ["--vary", "geometry.wall_mm=1.5,2", "--vary", "geometry.bottom_mm=2:3:2"]
+IDS = ["d000", "d001", "d002", "d003"]
+
+
+def design(out, *extra):
+    return main(["design", "pneunet", *GRID, *TINY, "--out", str(out), *extra])
+
+
+def rows(out):
+    with open(out / "designs.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def simulated(out):
+    """designs.csv without the wall time: everything a rerun anywhere must reproduce."""
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows(out)]
+
+
+@pytest.fixture(scope="module")
+def serial(tmp_path_factory):
+    out = tmp_path_factory.mktemp("design") / "serial"
+    assert design(out, "--workers", "0") == 0
+    return out
+
+
+@pytest.fixture
+def fresh_hash():
+    """The client hashes the source anew, as a new command would (the source hash is kept
+    per process, and this tree may change while the module runs)."""
+    design_module.source_hash.cache_clear()
+    yield
+    design_module.source_hash.cache_clear()
+
+
+def test_grid_gives_one_row_per_design_with_its_numbers_and_files(serial):
+    table = rows(serial)
+    assert [r["id"] for r in table] == IDS
+    assert [(r["geometry.wall_mm"], r["geometry.bottom_mm"]) for r in table] == [
+        ("1.5", "2.0"), ("1.5", "3.0"), ("2", "2.0"), ("2", "3.0")]
+    for r in table:
+        assert r["status"] == "ok" and r["message"] == ""
+        assert int(r["node_count"]) > 1000 and int(r["tet_count"]) > 4000
+        # More pressure, more motion: the 10 kPa peak exceeds the 4 kPa peak.
+        assert float(r["peak_tip_mm:p10kPa"]) > float(r["peak_tip_mm:p04kPa"]) > 0
+        assert float(r["peak_angle_deg:p10kPa"]) > float(r["peak_angle_deg:p04kPa"]) > 0
+        for k in (1, 2):
+            sites = [float(x) for x in r[f"sites_mm_k{k}"].split()]
+            assert len(sites) == k and all(12 < x < 118 for x in sites)
+            assert float(r[f"r2_heldout_k{k}"]) <= 1
+        reached = [k for k in (1, 2) if float(r[f"r2_heldout_k{k}"]) >= 0.99]
+        assert r["min_k"] == (str(reached[0]) if reached else "none up to 2")
+        cases = load_run(serial / "designs" / r["id"] / "run")
+        assert sorted(c.name for c in cases) == ["p04kPa", "p10kPa", "random_s0"]
+        sweep = json.loads((serial / "designs" / r["id"] / "sweep" / "best.json").read_text())
+        assert "heldout-schedule" in sweep["protocols"]
+    # A thinner wall bends further at the same pressure.
+    assert float(table[0]["peak_tip_mm:p10kPa"]) > float(table[2]["peak_tip_mm:p10kPa"])
+
+
+def test_best_json_names_the_best_design_per_k_and_the_report_its_figures(serial):
+    best = json.loads((serial / "best.json").read_text())
+    table = rows(serial)
+    for k in (1, 2):
+        top = max(table, key=lambda r: float(r[f"r2_heldout_k{k}"]))
+        assert best["k"][str(k)]["id"] == top["id"]
+        assert best["k"][str(k)]["r2_heldout"] == float(top[f"r2_heldout_k{k}"])
+    assert best["counts"] == {"ok": 4, "invalid": 0, "failed": 0}
+    text = (serial / "report.md").read_text()
+    for name in ("r2_vs_k.png", "front.png", "effects.png"):
+        assert (serial / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        assert f"]({name})" in text
+    assert all(r["id"] in text for r in table)
+
+
+def test_two_workers_give_the_serial_numbers_bit_for_bit(serial, tmp_path, capsys,
+                                                          fresh_hash):
+    assert design(tmp_path / "dask", "--workers", "2", "--no-figures") == 0
+    assert simulated(tmp_path / "dask") == simulated(serial)
+    err = capsys.readouterr().err
+    assert "local cluster of 2 worker(s)" in err and "4/4 done" in err and "running" in err
+
+
+def test_a_worker_lost_mid_design_is_retried_and_nothing_is_lost(serial, tmp_path,
+                                                                  monkeypatch, fresh_hash):
+    marker = tmp_path / "fired"
+    monkeypatch.setenv(FAULT_ENV, f"d001:{marker}")
+    assert design(tmp_path / "dask", "--workers", "2", "--no-figures") == 0
+    assert marker.exists()   # the worker that started d001 exited (os._exit)
+    assert simulated(tmp_path / "dask") == simulated(serial)
+    for i in IDS:
+        assert json.loads((tmp_path / "dask" / "designs" / i / "design.json").read_text()
+                          )["status"] == "ok"
+
+
+def test_rerun_after_an_interruption_redoes_only_what_was_unfinished(serial, tmp_path,
+                                                                      monkeypatch):
+    out = tmp_path / "resumed"
+    shutil.copytree(serial, out)
+    # As a study stopped while d002's files were being written and before d003 began:
+    # d002 has files but no design.json (plus a temporary file), d003 nothing.
+    (out / "designs" / "d002" / "design.json").unlink()
+    (out / "designs" / "d002" / ".design.json.x1y2").write_text("{")
+    shutil.rmtree(out / "designs" / "d003")
+    # The source the reference ran with (this tree may have changed since).
+    stored = json.loads((out / "designs" / "d000" / "design.json").read_text())["source_hash"]
+    monkeypatch.setattr(design_module, "source_hash", lambda: stored)
+    ran = []
+    real = design_module.run_design
+    monkeypatch.setattr(design_module, "run_design", lambda task: ran.append(task["id"])
+                        or real(task))
+    assert design(out, "--workers", "0") == 0
+    assert ran == ["d002", "d003"]
+    assert simulated(out) == simulated(serial)
+    assert json.loads((out / "best.json").read_text())["skipped"] == ["d000", "d001"]
+    # Other sweep options change every design's results: nothing is reused.
+    ran.clear()
+    assert main(["design", "pneunet", *GRID[:2], *TINY, "--out", str(out), "--workers", "0",
+                 "--max-sensors", "1", "--no-figures"]) == 0
+    assert ran == ["d000", "d001"]
+
+
+def test_a_wall_too_thick_for_the_width_is_recorded_invalid(tmp_path):
+    out = tmp_path / "invalid"
+    assert main(["design", "pneunet", "--vary", "geometry.wall_mm=8", *TINY, "--out", str(out),
+                 "--workers", "0"]) == 0
+    (row,) = rows(out)
+    assert row["status"] == "invalid" and "[geometry] wall_mm = 8.0" in row["message"]
+    assert row["node_count"] == "" and row["min_k"] == ""
+    assert json.loads((out / "best.json").read_text())["counts"]["invalid"] == 1
+
+
+def test_a_design_past_its_timeout_is_failed_and_the_study_goes_on(tmp_path):
+    out = tmp_path / "timeout"
+    assert main(["design", "pneunet", "--vary", "geometry.wall_mm=2,8", *TINY, "--out",
+                 str(out), "--workers", "0", "--timeout-s", "0.3", "--no-figures"]) == 0
+    first, second = rows(out)
+    assert first["status"] == "failed" and "timed out after 0.3 s" in first["message"]
+    assert second["status"] == "invalid"
+
+
+@pytest.mark.parametrize("vary, fragment", [
+    ("geometry.bogus_mm=1,2", "unknown key 'geometry.bogus_mm'"),
+    ("nosuch.key=1", "unknown key 'nosuch.key'"),
+    ("geometry.wall_mm=1.5,,2", "an empty value"),
+    ("geometry.wall_mm=a,b", "is a number in the scene"),
+    ("geometry.wall_mm=2:x:3", "'x' is not a number"),
+    ("geometry.wall_mm=2:4:1.5", "is not a whole number"),
+    ("geometry.wall_mm=2:4", "a grid needs the count"),
+    ("geometry.wall_mm=4:2:3", "empty range"),
+    ("geometry.wall_mm=2:4:0", "empty range"),
+    ("geometry.wall_mm", "expected KEY=V1,V2"),
+    ("solver.kind=1:2:2", "a range needs a numeric key"),
+    ("geometry=1,2", "unknown key"),
+    ("pressure.random=1,2", "is a table"),
+])
+def test_bad_vary_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, vary, fragment):
+    out = tmp_path / "o"
+    assert main(["design", "pneunet", "--vary", vary, "--out", str(out), "--workers", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("warpfinger: error:") and err.count("\n") == 1 and fragment in err
+    assert not out.exists()
+
+
+def test_latin_hypercube_puts_one_sample_in_every_stratum():
+    _, _, _, base = base_tables("pneunet", [])
+    axes = [parse_vary("geometry.wall_mm=1.5:2.5", base),
+            parse_vary("geometry.bottom_mm=2:4", base)]
+    points = latin_hypercube(axes, 7, seed=3)
+    for axis, lo, hi in ((axes[0], 1.5, 2.5), (axes[1], 2.0, 4.0)):
+        u = np.array([(p[axis.key] - lo) / (hi - lo) for p in points])
+        assert sorted(np.floor(u * 7).astype(int)) == list(range(7))
+    assert latin_hypercube(axes, 7, seed=3) == points != latin_hypercube(axes, 7, seed=4)
+    assert parse_vary("geometry.bottom_mm=2:4:3", base).grid_values() == (2.0, 3.0, 4.0)
+
+
+def test_workers_of_another_source_are_refused():
+    class Client:
+        closed = False
+
+        def run(self, fn):
+            return {"tcp://a:1": design_module.source_hash(), "tcp://b:2": "0" * 64}
+
+        def close(self):
+            self.closed = True
+
+    client = Client()
+    with pytest.raises(DesignError, match="worker tcp://b:2 runs other warpfinger source"):
+        check_versions(client)
+    assert client.closed
