@@ -12,8 +12,9 @@ import pytest
 from warpfinger.cli import main
 from warpfinger.run.runs import load_run
 from warpfinger.study import design as design_module
-from warpfinger.study.design import (FAULT_ENV, DesignError, base_tables, check_versions,
-                                     latin_hypercube, parse_vary)
+from warpfinger.study.design import (FAULT_ENV, DesignError, base_tables, latin_hypercube,
+                                     parse_vary)
+from warpfinger.study.design_cluster import check_versions
 
 # Coarse mesh (1,302-1,554 nodes), 2 levels of 0.025 s and a 0.03 s random schedule at
 # 400 frames/s (the sweep needs 10 frames a case): seconds a design, the plumbing not
@@ -157,11 +158,11 @@ def test_a_wall_too_thick_for_the_width_is_recorded_invalid(tmp_path):
 
 def test_a_design_past_its_timeout_is_failed_and_the_study_goes_on(tmp_path):
     out = tmp_path / "timeout"
-    assert main(["design", "pneunet", "--vary", "geometry.wall_mm=2,8", *TINY, "--out",
-                 str(out), "--workers", "0", "--timeout-s", "0.3", "--no-figures"]) == 0
+    assert main(["design", "pneunet", "--vary", "geometry.wall_mm=8,2", *TINY, "--out",
+                 str(out), "--workers", "0", "--timeout-s", "2", "--no-figures"]) == 0
     first, second = rows(out)
-    assert first["status"] == "failed" and "timed out after 0.3 s" in first["message"]
-    assert second["status"] == "invalid"
+    assert first["status"] == "invalid"
+    assert second["status"] == "failed" and "timed out after 2 s" in second["message"]
 
 
 @pytest.mark.parametrize("vary, fragment", [

@@ -478,11 +478,13 @@ class SolverConfig:
     """Implicit solver: the time step h [s] it starts with and grows back to; it is halved
     where a Newton solve fails or an element would invert, and a frame's substeps never
     cross the frame's end."""
-    newton_tol: float = _key("newton_tol", rule=POSITIVE, default=1.0e-6)
+    newton_tol: float = _key("newton_tol", rule=POSITIVE, default=1.0e-5)
     """Implicit solver: a step's Newton solve has converged when the largest nodal
     out-of-balance force of the incremental potential, over free components, is below this
     fraction of the reference force (the larger of the largest external nodal load and
-    the largest out-of-balance force at the step's predictor) [-]."""
+    the largest out-of-balance force at the step's predictor) [-]. On the 8 mm finger at
+    4 kPa the tip error against the explicit solver is the same, to 1e-5 of the peak, at
+    1e-4 and 1e-5 (BENCHMARKS.md)."""
     newton_max_iterations: int = _key("newton_max_iterations", int, rule=AT_LEAST_ONE,
                                       default=25)
     """Implicit solver: Newton iterations of one step before the step is halved."""

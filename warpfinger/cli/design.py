@@ -136,7 +136,8 @@ def cmd_design(args) -> int:
     import sys
     from pathlib import Path
 
-    from warpfinger.study.design import Execution, run_designs, source_hash
+    from warpfinger.study.design import source_hash
+    from warpfinger.study.design_cluster import Execution, run_designs
     from warpfinger.study.design_report import write_csv, write_report
 
     axes, designs, scene, options = plan(args)

@@ -9,8 +9,8 @@ in this process (``workers=0``). A task returns its files as bytes; only the cli
 each file atomically, so no shared file system is assumed.
 
 Phases: the space (:func:`parse_vary`, :func:`grid`, :func:`latin_hypercube`), the
-per-design task (:func:`run_design`), execution (:func:`run_designs`), the report
-(:mod:`warpfinger.study.design_report`).
+per-design task (:func:`run_design`), execution and storage
+(:mod:`warpfinger.study.design_cluster`), the report (:mod:`warpfinger.study.design_report`).
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ import json
 import math
 import os
 from pathlib import Path
-import sys
 import time
 
 import numpy as np
@@ -31,8 +30,8 @@ import numpy as np
 from warpfinger.errors import SceneError, WarpfingerError
 
 __all__ = ["DesignError", "Axis", "Design", "StudyOptions", "parse_vary", "grid",
-           "latin_hypercube", "plan_designs", "source_hash", "run_design", "run_designs",
-           "FAULT_ENV"]
+           "latin_hypercube", "plan_designs", "source_hash", "run_design", "design_metrics",
+           "FAULT_ENV", "EVENT_TOPIC"]
 
 FAULT_ENV = "WARPFINGER_DESIGN_FAULT"
 """Test hook: ``<design id>:<marker file>``; the process that starts that design creates
@@ -41,7 +40,6 @@ lost mid-design, exactly once."""
 HELDOUT = "heldout-schedule"
 EVENT_TOPIC = "warpfinger-design"
 """Dask event topic on which a task announces that it started (id, worker, time)."""
-_DESIGN_JSON = "design.json"
 
 
 class DesignError(WarpfingerError):
@@ -81,7 +79,7 @@ class Axis:
         return self._cast(self.lo + u * (self.hi - self.lo))
 
     def _cast(self, v):
-        return int(round(v)) if self.integer else float(f"{float(v):.10g}")
+        return round(v) if self.integer else float(f"{float(v):.10g}")
 
 
 def _fmt(v) -> str:
@@ -334,6 +332,17 @@ def _quiet_warp() -> None:
         wp.config.log_level = wp.LOG_ERROR
 
 
+def _load_threaded_libraries() -> None:
+    """Load BLAS and MKL (PARDISO) now: a thread limit holds for the libraries loaded
+    when it is set."""
+    import scipy.linalg  # noqa: F401
+
+    try:
+        import pypardiso  # noqa: F401
+    except ImportError:   # SuperLU then; nothing threaded to load
+        pass
+
+
 def _fault_hook(design_id: str) -> None:
     spec = os.environ.get(FAULT_ENV, "")
     target, _, marker = spec.partition(":")
@@ -387,6 +396,7 @@ def run_design(task: dict) -> dict:
     _announce(task["id"])
     _fault_hook(task["id"])
     start = time.perf_counter()
+    _load_threaded_libraries()
     out = {"id": task["id"], "digest": task["digest"], "status": "ok", "message": "",
            "metrics": {}, "files": {}, "source_hash": source_hash()}
     with threadpool_limits(1), tempfile.TemporaryDirectory(prefix="warpfinger-design-") as tmp:
@@ -480,299 +490,3 @@ def design_metrics(scene, mesh, cases, result, target_r2: float) -> dict:
     return {"node_count": int(mesh.node_count), "tet_count": int(mesh.tet_count),
             "motion": motion, "k": per_k, "max_k": max(int(k) for k in per_k),
             "min_k": min(reached) if reached else None}
-
-
-# --- Execution --------------------------------------------------------------------------------
-
-@dataclass(frozen=True, kw_only=True)
-class Execution:
-    """Where designs run.
-
-    Attributes:
-        workers: Processes of the embedded LocalCluster (one thread each); 0 runs every
-            design in this process, one after the other.
-        scheduler: ``tcp://HOST:PORT`` or a scheduler file of a running cluster.
-        timeout_s: Wall-clock limit per design [s], None for none.
-        retries: Reruns of a task that raised (a lost worker is rescheduled by Dask).
-        dashboard: Start the LocalCluster's dashboard (and print its address).
-    """
-
-    workers: int = 1
-    scheduler: str | None = None
-    timeout_s: float | None = None
-    retries: int = 2
-    dashboard: bool = True
-
-
-def finished(out: Path, design: Design) -> dict | None:
-    """The stored result of ``design`` if it finished (ok or invalid) with this digest."""
-    path = out / "designs" / design.id / _DESIGN_JSON
-    try:
-        stored = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
-    if stored.get("digest") != design.digest or stored.get("status") not in ("ok", "invalid"):
-        return None
-    return stored
-
-
-def store(out: Path, design: Design, result: dict) -> dict:
-    """Write a design's files, then its design.json (the mark that it is finished)."""
-    from warpfinger.run.atomic import write_bytes, write_text
-
-    folder = out / "designs" / design.id
-    (folder / _DESIGN_JSON).unlink(missing_ok=True)
-    for rel, data in result["files"].items():
-        write_bytes(folder / rel, data)
-    for sub in ("run", "sweep"):   # files of an earlier attempt this result does not hold
-        for path in sorted((folder / sub).rglob("*")) if (folder / sub).is_dir() else []:
-            rel = path.relative_to(folder).as_posix()
-            if path.is_file() and not path.name.startswith(".") and rel not in result["files"]:
-                path.unlink()
-    record = {"id": design.id, "digest": design.digest, "values": design.values,
-              "status": result["status"], "message": result["message"],
-              "metrics": result["metrics"], "wall_s": result["wall_s"],
-              "source_hash": result.get("source_hash"), "overrides": list(design.overrides),
-              "scene_toml": design.scene_toml}
-    write_text(folder / _DESIGN_JSON, json.dumps(record, indent=2) + "\n")
-    return record
-
-
-def _task(design: Design, scene: tuple, options: StudyOptions) -> dict:
-    name, path, text = scene
-    return {"id": design.id, "digest": design.digest,
-            "scene": (name, None if path is None else str(path), text),
-            "overrides": list(design.overrides), "options": options.results_key()}
-
-
-def _failed(design: Design, message: str, wall: float = math.nan) -> dict:
-    return {"id": design.id, "digest": design.digest, "status": "failed", "message": message,
-            "metrics": {}, "files": {}, "wall_s": wall}
-
-
-class _Progress:
-    """Designs done / running / failed and the time left, one line on each change."""
-
-    def __init__(self, total: int, skipped: int, slots: int, stream):
-        self.total, self.done, self.failed, self.invalid = total, skipped, 0, 0
-        self.slots, self.stream, self.walls = max(slots, 1), stream, []
-        self.start = time.perf_counter()
-
-    def say(self, text: str) -> None:
-        if self.stream is not None:
-            self.stream.write(f"design: {text}\n")
-            self.stream.flush()
-
-    def finish(self, record: dict, running: int) -> None:
-        self.done += 1
-        self.failed += record["status"] == "failed"
-        self.invalid += record["status"] == "invalid"
-        if math.isfinite(record.get("wall_s", math.nan)):
-            self.walls.append(record["wall_s"])
-        left = self.total - self.done
-        eta = ""
-        if self.walls and left:
-            eta = f", about {_duration(np.mean(self.walls) * left / self.slots)} left"
-        self.say(f"{record['id']} {record['status']}"
-                 + (f" ({record['message']})" if record["message"] else "")
-                 + f"; {self.done}/{self.total} done, {running} running, {self.failed} failed, "
-                 f"{self.invalid} invalid{eta}")
-
-
-def _duration(seconds: float) -> str:
-    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min"
-
-
-def run_designs(out: Path, designs: list[Design], scene: tuple, options: StudyOptions,
-                execution: Execution, *, stream=sys.stderr, on_result=None) -> dict:
-    """Run every unfinished design, write each result as it arrives; return all records.
-
-    Args:
-        out: The study folder (``out/designs/<id>/``).
-        scene: (name, path, TOML text) of the base scene.
-        on_result: Called with the records so far after each design (writes designs.csv).
-
-    Returns:
-        ``{"records": {id: record}, "ran": [ids], "skipped": [ids], "dashboard": str|None}``.
-    """
-    records, todo = {}, []
-    for d in designs:
-        stored = finished(out, d)
-        (records.__setitem__(d.id, stored) if stored else todo.append(d))
-    skipped = [d for d in designs if d.id in records]
-    progress = _Progress(len(designs), len(skipped), execution.workers or 1, stream)
-    if skipped:
-        progress.say(f"{len(skipped)} design(s) finished earlier, skipped: "
-                     + " ".join(d.id for d in skipped))
-    info = {"records": records, "ran": [d.id for d in todo], "skipped": [d.id for d in skipped],
-            "dashboard": None}
-
-    def accept(design: Design, result: dict, running: int) -> None:
-        records[design.id] = store(out, design, result)
-        progress.finish(records[design.id], running)
-        if on_result is not None:
-            on_result(records)
-
-    if not todo:
-        return info
-    if execution.workers == 0 and execution.scheduler is None:
-        for d in todo:
-            accept(d, _serial(d, scene, options, execution.timeout_s), 0)
-        return info
-    with _connect(execution, stream) as client:
-        info["dashboard"] = _dashboard(client)
-        if info["dashboard"]:
-            progress.say(f"dashboard {info['dashboard']}")
-        progress.slots = max(1, sum(w.get("nthreads", 1) for w in
-                                    client.scheduler_info()["workers"].values()))
-        _dask(client, todo, scene, options, execution, accept)
-    return info
-
-
-def _serial(design: Design, scene: tuple, options: StudyOptions, timeout_s) -> dict:
-    """One design in this process; ``timeout_s`` by SIGALRM where the platform has it."""
-    import signal
-
-    task = _task(design, scene, options)
-    if not timeout_s or not hasattr(signal, "setitimer"):
-        return run_design(task)
-
-    def expire(signum, frame):
-        raise TimeoutError(f"timed out after {timeout_s:g} s")
-
-    old = signal.signal(signal.SIGALRM, expire)
-    signal.setitimer(signal.ITIMER_REAL, timeout_s)
-    try:
-        return run_design(task)
-    except TimeoutError as exc:   # raised outside the task's own guard (say, meshing)
-        return _failed(design, str(exc), timeout_s)
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, old)
-
-
-class _connect:
-    """A Dask client: to ``execution.scheduler``, else to a new LocalCluster (closed after)."""
-
-    def __init__(self, execution: Execution, stream):
-        self.execution, self.stream, self.cluster, self.client = execution, stream, None, None
-
-    def __enter__(self):
-        import dask
-        from distributed import Client, LocalCluster
-
-        ex = self.execution
-        try:
-            if ex.scheduler is not None:
-                if Path(ex.scheduler).is_file():
-                    self.client = Client(scheduler_file=ex.scheduler, timeout="20s")
-                else:
-                    self.client = Client(ex.scheduler, timeout="20s")
-                self.client.wait_for_workers(1, timeout=60)
-            else:
-                with dask.config.set({"distributed.scheduler.worker-saturation": 1.0,
-                                      "distributed.worker.daemon": False}):
-                    self.cluster = LocalCluster(
-                        n_workers=ex.workers, threads_per_worker=1, processes=True,
-                        dashboard_address=":0" if ex.dashboard else None,
-                        silence_logs=40)
-                self.client = Client(self.cluster)
-        except (OSError, TimeoutError) as exc:
-            self.__exit__(None, None, None)
-            where = ex.scheduler or "a local cluster"
-            raise DesignError(f"cannot reach {where}: {exc}") from None
-        check_versions(self.client)
-        return self.client
-
-    def __exit__(self, *exc):
-        for thing in (self.client, self.cluster):
-            if thing is not None:
-                try:
-                    thing.close()
-                except Exception:   # closing after a failure must not hide it
-                    pass
-        return False
-
-
-def _worker_hash() -> str:
-    from warpfinger.study.design import source_hash as worker_source_hash
-
-    return worker_source_hash()
-
-
-def check_versions(client) -> None:
-    """Refuse workers whose warpfinger source differs from the client's (one line)."""
-    here = source_hash()
-    try:
-        hashes = client.run(_worker_hash)
-    except Exception as exc:   # a worker without warpfinger fails to import the function
-        client.close()
-        raise DesignError(f"the workers cannot run warpfinger ({type(exc).__name__}: {exc}): "
-                          "install the same warpfinger on every worker") from None
-    bad = {addr: h for addr, h in hashes.items() if h != here}
-    if bad:
-        addr, h = sorted(bad.items())[0]
-        client.close()
-        raise DesignError(f"worker {addr} runs other warpfinger source (hash {h[:12]}, here "
-                          f"{here[:12]}; {len(bad)} of {len(hashes)} workers differ): install "
-                          "the same version on every worker")
-
-
-def _dashboard(client) -> str | None:
-    try:
-        return client.dashboard_link if client.scheduler_info().get("services", {}).get(
-            "dashboard") else None
-    except Exception:   # no dashboard service
-        return None
-
-
-def _dask(client, todo: list[Design], scene: tuple, options: StudyOptions,
-          execution: Execution, accept) -> None:
-    """Submit every design, take results as they finish, enforce the timeout."""
-    from distributed import wait
-
-    futures = {}
-    for d in todo:
-        f = client.submit(run_design, _task(d, scene, options), key=f"design-{d.id}-{d.digest}",
-                          retries=execution.retries, pure=False)
-        futures[f] = d
-    started: dict[str, tuple[float, str]] = {}
-    pending = set(futures)
-    while pending:
-        try:
-            done, rest = wait(list(pending), timeout=1.0, return_when="FIRST_COMPLETED")
-        except TimeoutError:   # nothing finished within the second
-            done, rest = (), pending
-        pending = set(rest)
-        for event_time, msg in client.get_events(EVENT_TOPIC):
-            if isinstance(msg, dict) and msg.get("id"):
-                started[msg["id"]] = (msg["start"], msg["worker"])
-        running = sum(1 for f in pending if futures[f].id in started)
-        for f in done:
-            accept(futures[f], _result_of(f, futures[f]), running)
-        if execution.timeout_s:
-            _expire(client, futures, pending, started, execution.timeout_s, accept)
-
-
-def _result_of(future, design: Design) -> dict:
-    try:
-        return future.result()
-    except Exception as exc:   # KilledWorker (lost too often), or a task that kept raising
-        return _failed(design, f"{type(exc).__name__}: {exc}")
-
-
-def _expire(client, futures, pending: set, started: dict, timeout_s: float, accept) -> None:
-    """Cancel designs running past ``timeout_s`` and restart their workers (a running
-    Python task cannot be stopped otherwise)."""
-    now = time.time()
-    for f in list(pending):
-        d = futures[f]
-        if d.id in started and now - started[d.id][0] > timeout_s and f.status == "pending":
-            client.cancel(f)
-            try:
-                client.restart_workers([started[d.id][1]])
-            except Exception:   # the worker may have gone already
-                pass
-            pending.discard(f)
-            accept(d, _failed(d, f"timed out after {timeout_s:g} s", now - started[d.id][0]),
-                   len(pending))

@@ -259,12 +259,12 @@ def _markdown(records, keys, best, command, figures) -> str:
     kmax = _max_k(records)
     c = best["counts"]
     lines = ["# Design study", "",
-             f"{len(records)} designs over {', '.join(f'`{k}`' for k in keys)}: {c['ok']} ok, "
-             f"{c['invalid']} invalid, {c['failed']} failed. Each design: mesh, settle, the "
-             "scene's level cases and its random schedule, then the sensor sweep. R^2 is the "
-             "worst of tip x and z on the held-out random schedule (readout fitted on the "
-             "level runs, sets chosen by the level runs only); target "
-             f"R^2 >= {best['target_r2']:g}.", ""]
+             (f"{len(records)} designs over {', '.join(f'`{k}`' for k in keys)}: "
+              f"{c['ok']} ok, {c['invalid']} invalid, {c['failed']} failed. Each design: mesh, "
+              "settle, the scene's level cases and its random schedule, then the sensor sweep. "
+              "R^2 is the worst of tip x and z on the held-out random schedule (readout fitted "
+              "on the level runs, sets chosen by the level runs only); target "
+              f"R^2 >= {best['target_r2']:g}."), ""]
     if command:
         lines += ["```", command, "```", ""]
     head = ["id", *keys, *(f"R^2 k={k}" for k in range(1, kmax + 1)), "least k",
@@ -291,6 +291,6 @@ def _markdown(records, keys, best, command, figures) -> str:
               f"\nNo design reaches R^2 {best['target_r2']:g} with up to {kmax} sensors."]
     if figures:
         lines += ["", "## Figures", ""] + [f"![{n}]({n})" for n in figures]
-    lines += ["", "Per design: `designs/<id>/run/` (case files, docs/run-format.md), "
-              "`designs/<id>/sweep/` (docs/sweep.md), `designs/<id>/design.json`.", ""]
+    lines += ["", ("Per design: `designs/<id>/run/` (case files, docs/run-format.md), "
+                   "`designs/<id>/sweep/` (docs/sweep.md), `designs/<id>/design.json`."), ""]
     return "\n".join(lines)

@@ -92,11 +92,29 @@ def device_terms(contact=None, substrate=None, terms=()) -> list:
     return out
 
 
+def term_source(term):
+    """The model behind a force term: a :class:`DeviceTerm`'s source, the penalty of a
+    ``warpfinger.fem.terms`` contact term, the strip of a substrate term, else the term."""
+    for attr in ("source", "penalty", "strip"):
+        value = getattr(term, attr, None)
+        if value is not None:
+            return value
+    return term
+
+
+def term_has_tangent(term) -> bool:
+    """Whether Newton statics models ``term``: its ``has_tangent``, else whether it has a
+    host Hessian (``EnergyTerm.hessian``)."""
+    flag = getattr(term, "has_tangent", None)
+    return bool(flag) if flag is not None else callable(getattr(term, "hessian", None))
+
+
 def term_named(terms, name: str):
-    """The source model of the term called ``name`` in ``terms``, or None."""
+    """The model behind the term called ``name`` in ``terms`` (:func:`term_source`), or
+    None."""
     for term in terms:
         if getattr(term, "name", None) == name:
-            return getattr(term, "source", term)
+            return term_source(term)
     return None
 
 
@@ -187,7 +205,7 @@ class Solver:
         """Why Newton statics cannot solve this solver's equilibrium (a phrase for an error
         message), or None when it can: the same energy with an exact tangent."""
         for term in self.terms:
-            if not getattr(term, "has_tangent", False):
+            if not term_has_tangent(term):
                 label = getattr(term, "label", None) or f"the {term.name} term"
                 return f"{label} (no tangent)"
         return None

@@ -145,7 +145,7 @@ class SolverImplicit(Solver):
         if not self.dt_max > 0.0:
             raise WarpfingerError(f"[solver] implicit_dt_ms = {self.dt_max * 1e3!r}: "
                                   "must be > 0")
-        self.tol = float(getattr(config, "newton_tol", 1.0e-6))
+        self.tol = float(getattr(config, "newton_tol", 1.0e-5))
         self.max_iterations = int(getattr(config, "newton_max_iterations", 25))
         self.damping = float(getattr(config, "damping", 0.0))
         self.relaxer = SolverExplicit(model, config, max_speed=max_speed, terms=self.terms)

@@ -60,7 +60,7 @@ import warp as wp
 from warpfinger.kernels import xpbd as kx
 from warpfinger.fem.model import Control, Model, State
 from warpfinger.fem.solvers.base import (SimulationError, Solver, SolverTermError,
-                                         device_terms)
+                                         device_terms, term_source)
 from warpfinger.fem.solvers.elastic import (_VOLUMETRIC, ElasticForces, deviatoric_scheme,
                                             volumetric_scheme)
 from warpfinger.fem.solvers.relax import RelaxResult
@@ -263,7 +263,7 @@ class SolverXPBD(Solver):
                 raise SolverTermError(
                     f"{label}: the xpbd solver has no constraints for this term (it models "
                     f"{', '.join(CONSTRAINTS)} only); use solver.kind = 'explicit'")
-            self.constraints.append(make(self, getattr(term, "source", term)))
+            self.constraints.append(make(self, term_source(term)))
 
     @property
     def colour_count(self) -> tuple[int, int]:
