@@ -1,6 +1,6 @@
 """``warpfinger design``: a 2 x 2 study of wall thickness and bottom layer on the coarse mesh
 with tiny schedules, run in this process (the reference, a module fixture) and on a
-2-worker LocalCluster, also with a worker lost mid-design; resuming; bad input."""
+2-worker LocalCluster with a worker lost mid-design; resuming; bad input."""
 
 import csv
 import json
@@ -16,16 +16,16 @@ from warpfinger.study.design import (FAULT_ENV, DesignError, base_tables, latin_
                                      parse_vary)
 from warpfinger.study.design_cluster import check_versions
 
-# Coarse mesh (1,302-1,554 nodes), 2 levels of 0.025 s and a 0.03 s random schedule at
-# 400 frames/s (the sweep needs 10 frames a case): seconds a design, the plumbing not
+# Coarse mesh (1,302 nodes), 2 levels of 0.025 s and a 0.03 s random schedule up to 10 kPa
+# at 400 frames/s (the sweep needs 10 frames a case): seconds a design, the plumbing not
 # the physics.
 TINY = ["--set", "mesh.min_layers=1", "--max-size-mm", "8",
         "--set", "pressure.levels_kpa=[4.0, 10.0]", "--set", "pressure.ramp_s=0.01",
         "--set", "pressure.hold_s=0.005", "--set", "pressure.release_s=0.01",
         "--set", "pressure.random.duration_s=0.03", "--set", "pressure.random.step_min_s=0.01",
         "--set", "pressure.random.step_max_s=0.015", "--set", "pressure.random.ramp_s=0.005",
-        "--set", "output.frame_rate_hz=400", "--max-sensors", "2", "--no-dashboard"]
-GRID = ["--vary", "geometry.wall_mm=1.5,2", "--vary", "geometry.bottom_mm=2:3:2"]
+        "--set", "pressure.random.level_max_kpa=10.0", "--set", "output.frame_rate_hz=400", "--max-sensors", "2", "--no-dashboard"]
+GRID = ["--vary", "geometry.wall_mm=2,2.5", "--vary", "geometry.bottom_mm=2:3:2"]
 IDS = ["d000", "d001", "d002", "d003"]
 
 
@@ -63,7 +63,7 @@ def test_grid_gives_one_row_per_design_with_its_numbers_and_files(serial):
     table = rows(serial)
     assert [r["id"] for r in table] == IDS
     assert [(r["geometry.wall_mm"], r["geometry.bottom_mm"]) for r in table] == [
-        ("1.5", "2.0"), ("1.5", "3.0"), ("2", "2.0"), ("2", "3.0")]
+        ("2", "2.0"), ("2", "3.0"), ("2.5", "2.0"), ("2.5", "3.0")]
     for r in table:
         assert r["status"] == "ok" and r["message"] == ""
         assert int(r["node_count"]) > 1000 and int(r["tet_count"]) > 4000
@@ -99,21 +99,18 @@ def test_best_json_names_the_best_design_per_k_and_the_report_its_figures(serial
     assert all(r["id"] in text for r in table)
 
 
-def test_two_workers_give_the_serial_numbers_bit_for_bit(serial, tmp_path, capsys,
-                                                          fresh_hash):
-    assert design(tmp_path / "dask", "--workers", "2", "--no-figures") == 0
-    assert simulated(tmp_path / "dask") == simulated(serial)
-    err = capsys.readouterr().err
-    assert "local cluster of 2 worker(s)" in err and "4/4 done" in err and "running" in err
-
-
-def test_a_worker_lost_mid_design_is_retried_and_nothing_is_lost(serial, tmp_path,
-                                                                  monkeypatch, fresh_hash):
+def test_two_workers_with_one_lost_mid_design_give_the_serial_numbers_bit_for_bit(
+        serial, tmp_path, monkeypatch, capsys, fresh_hash):
+    # One run for both properties (each costs minutes here): the worker that starts d001
+    # exits (os._exit); the scheduler runs d001 again on a worker, and every design's
+    # numbers are the in-process run's to the last bit.
     marker = tmp_path / "fired"
     monkeypatch.setenv(FAULT_ENV, f"d001:{marker}")
     assert design(tmp_path / "dask", "--workers", "2", "--no-figures") == 0
-    assert marker.exists()   # the worker that started d001 exited (os._exit)
+    assert marker.exists()
     assert simulated(tmp_path / "dask") == simulated(serial)
+    err = capsys.readouterr().err
+    assert "local cluster of 2 worker(s)" in err and "4/4 done" in err and "running" in err
     for i in IDS:
         assert json.loads((tmp_path / "dask" / "designs" / i / "design.json").read_text()
                           )["status"] == "ok"

@@ -259,7 +259,8 @@ def test_long_backward_euler_steps_reach_the_static_equilibrium():
     # 1e-8, and the incremental potential's minimiser is the static equilibrium of the
     # same potential (the inertia weight (1 + alpha h) / h^2 times |x - x_n| vanishes
     # there). Both solves stop at residuals below 1e-8 of the force, so the displacement
-    # from the settled state agrees to about that relative to its size; allow 1e-5.
+    # from the settled state agrees to about that relative to its size (measured 3e-9,
+    # after 4.6e-3, 6.9e-5, 3.0e-5, 2.8e-6, 1.6e-7 at the earlier steps); allow 1e-5.
     u, u_ref = x - x0, x_ref - x0
     assert np.abs(u - u_ref).max() <= 1e-5 * np.abs(u_ref).max()
 

@@ -235,7 +235,7 @@ def test_uniaxial_tension_matches_compressible_closed_form(volumetric):
         lt = state.positions()[side, 1].mean() / L
         P_ref, lt_ref = uniaxial_nominal_stress_compressible(lam, m.c10, m.c20, m.c30, m.bulk)
         # Reference: P11 = 2 W1 J^(-2/3) (lam^2 - lt^2) / lam with P22(lam, lt) = 0
-        # (warpfinger.fem.material). Relaxed to 1e-6; the brief asks for 1 %.
+        # (warpfinger.fem.material). Relaxed to 1e-6; checked to 1e-3.
         assert P11 == pytest.approx(P_ref, rel=1e-3)
         assert lt == pytest.approx(lt_ref, rel=1e-4)
         # Homogeneous: every node where F X puts it.
@@ -656,7 +656,7 @@ def test_cantilever_edge_smoothed_meets_beam_theory_at_the_default_mesh():
     delta_t = beam_theory(runs[0][1])[1]
     errors = [1 - d / delta_t for d, _ in runs]
     # Reference: delta_T (Timoshenko). Converges from below, monotonically, and at the
-    # scene's default mesh (1.25 mm, 4 layers) lies within the 3 %; the converged
+    # scene's default mesh (1.25 mm, 4 layers) lies within 3 %; the converged
     # 3D beam itself is 1.7 % stiffer than Timoshenko (the plain-tet Richardson limit
     # 0.983 delta_T, test above), so 3 % leaves 1.3 % for the discretisation.
     assert errors[0] > errors[1] > errors[2] > 0

@@ -15,13 +15,15 @@ import tempfile
 import time
 from pathlib import Path
 
-# The tiny schedules of tests/test_design.py: coarse mesh, 0.025 s levels, 0.03 s schedule.
+# The tiny schedules of tests/test_design.py: coarse mesh, 0.025 s levels, 0.03 s schedule
+# up to 10 kPa.
 TINY = ["--set", "mesh.min_layers=1", "--max-size-mm", "8",
         "--set", "pressure.levels_kpa=[4.0, 10.0]", "--set", "pressure.ramp_s=0.01",
         "--set", "pressure.hold_s=0.005", "--set", "pressure.release_s=0.01",
         "--set", "pressure.random.duration_s=0.03", "--set", "pressure.random.step_min_s=0.01",
         "--set", "pressure.random.step_max_s=0.015", "--set", "pressure.random.ramp_s=0.005",
-        "--set", "output.frame_rate_hz=400", "--max-sensors", "2", "--no-dashboard",
+        "--set", "pressure.random.level_max_kpa=10.0", "--set", "output.frame_rate_hz=400",
+        "--max-sensors", "2", "--no-dashboard",
         "--no-figures", "--quiet"]
 
 
@@ -70,7 +72,7 @@ def study(workers: int, designs: int, out: Path) -> dict:
     """Wall time of one `design` command over ``designs`` designs (cluster start included)."""
     from warpfinger.cli import main
 
-    walls = ",".join(f"{1.5 + 0.25 * i:g}" for i in range(designs))
+    walls = ",".join(f"{2 + 0.125 * i:g}" for i in range(designs))
     t0 = time.perf_counter()
     rc = main(["design", "pneunet", "--vary", f"geometry.wall_mm={walls}", *TINY,
                "--out", str(out), "--workers", str(workers)])

@@ -180,12 +180,11 @@ def _fmt(v, nd=2):
 
 def render(res: dict) -> str:
     m = res.get("machine", {})
-    lines = [(f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores, Python "
-             f"{m.get('python', '?')}; MKL pinned to one thread. Load average (1 min) over "
-             f"the runs: {', '.join(f'{x:.1f}' for x in res.get('loads', []))} "
-             "(other work ran on the machine, the other core busy: times are upper bounds)."),
-             "", ("Command: `python tools/bench_linear.py` (parts `--part systems`, `settle`, "
-             "`sweep`; see its docstring)."), ""]
+    lines = ["", (f"Machine: {m.get('cpu', '?')}, {m.get('cores', '?')} cores, Python "
+                  f"{m.get('python', '?')}; MKL pinned to one thread. Load average (1 min) "
+                  f"over the runs: {', '.join(f'{x:.1f}' for x in res.get('loads', []))} "
+                  "(other work ran on the machine, the other core busy: times are upper "
+                  "bounds)."), ""]
     if res.get("systems"):
         lines += [("Rest-shape augmented system of the finger (first Newton system of the "
                   "settle; `n` unknowns, nonzeros of the full matrix); times in seconds, "

@@ -117,6 +117,8 @@ def main(argv=None) -> int:
     p.add_argument("--kernel-steps", type=int, default=300)
     p.add_argument("--repeats", type=int, default=3, help="bare-step timings (median)")
     p.add_argument("--profile", action="store_true", help="profile the longer case")
+    p.add_argument("--compare-refresh", action="store_true",
+                   help="also time the cases with one stable-step estimate per frame")
     p.add_argument("--md", action="store_true", help=f"write BENCHMARKS.md section '{SECTION}'")
     p.add_argument("--label", default="", help="what this run measures (a table row label)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -154,9 +156,9 @@ def main(argv=None) -> int:
     per_estimate = estimate_ms(runner.solver, settled)
     contact = "on" if runner.contact is not None else "off"
     rows = [
-        ("case 1", f"{d1:g} s simulated, {s1:,} steps, {e1} estimates, {c1:.2f} s CPU "
+        ("case 1", f"{d1:g} s simulated, {s1:,} steps, {e1} full estimates, {c1:.2f} s CPU "
                    f"({w1:.2f} s wall)"),
-        ("case 2", f"{d2:g} s simulated, {s2:,} steps, {e2} estimates, {c2:.2f} s CPU "
+        ("case 2", f"{d2:g} s simulated, {s2:,} steps, {e2} full estimates, {c2:.2f} s CPU "
                    f"({w2:.2f} s wall)"),
         ("contact list builds in case 1 / case 2", f"{b1 - b0} / {b2 - b1}"),
         ("marginal step inside simulate [ms CPU]", f"{marginal:.3f} (wall {marginal_wall:.3f})"),
@@ -170,6 +172,23 @@ def main(argv=None) -> int:
           f"level {args.pressure_kpa:g} kPa (pressure at the end of case 2: {level:.4g} Pa)")
     for name, value in rows:
         print(f"{name}: {value}")
+    if args.compare_refresh:
+        # The in-frame stable-step refresh of the stepping loop against one estimate per
+        # frame (the solver's ``follows_stable_dt`` off), interleaved in this process.
+        marginals = {True: [], False: []}
+        for _ in range(args.repeats):
+            for follow in (True, False):
+                runner.solver.follows_stable_dt = follow
+                a = case_time(runner, spec, d1)
+                b = case_time(runner, spec, d2)
+                marginals[follow].append((b[1] - a[1]) / (b[2] - a[2]) * 1e3)
+        del runner.solver.follows_stable_dt
+        for follow in (True, False):
+            name = ("marginal step, refresh within frames [ms CPU]" if follow else
+                    "marginal step, one estimate per frame [ms CPU]")
+            values = ", ".join(f"{v:.3f}" for v in marginals[follow])
+            rows.append((name, f"{median(marginals[follow]):.3f} (runs: {values})"))
+            print(f"{name}: {rows[-1][1]}")
     if args.profile:
         out = io.StringIO()
         stats = pstats.Stats(prof, stream=out)

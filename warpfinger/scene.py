@@ -482,9 +482,11 @@ class SolverConfig:
     """Implicit solver: a step's Newton solve has converged when the largest nodal
     out-of-balance force of the incremental potential, over free components, is below this
     fraction of the reference force (the larger of the largest external nodal load and
-    the largest out-of-balance force at the step's predictor) [-]. On the 8 mm finger at
-    4 kPa the tip error against the explicit solver is the same, to 1e-5 of the peak, at
-    1e-4 and 1e-5 (BENCHMARKS.md)."""
+    the largest out-of-balance force at the step's predictor) [-], or when a full Newton
+    step moves no node by more than this fraction of the time step's motion (the increment
+    test, for contact at edges and vertices, where Newton converges slowly). Tip error
+    against the explicit solver, 6 mm finger, 4 kPa, 5 ms: 0.09 % of the peak at 1e-6,
+    0.15 % at 1e-5 (BENCHMARKS.md)."""
     newton_max_iterations: int = _key("newton_max_iterations", int, rule=AT_LEAST_ONE,
                                       default=25)
     """Implicit solver: Newton iterations of one step before the step is halved."""

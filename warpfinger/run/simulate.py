@@ -99,8 +99,8 @@ class CaseRunner:
 
     def _write(self, array, setter, value) -> None:
         """``setter(value)``; on the CPU through a cached view of ``array``'s memory: the
-        same float32 rounding (NumPy's cast), without a temporary array per step (measured
-        0.25 us against 140 us, once per step)."""
+        same float32 rounding (NumPy's cast), without a temporary array per step
+        (BENCHMARKS.md, "Explicit step inside simulate")."""
         if not array.device.is_cpu:
             setter(value)
             return

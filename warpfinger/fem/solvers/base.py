@@ -192,6 +192,11 @@ class Solver:
         """The residual :meth:`relax` measures (an object of ``relax.py``'s probe shape)."""
         raise NotImplementedError
 
+    def refresh_dt(self, state: State) -> float:
+        """An estimate [s] the stepping loop follows within a frame, relative to its value at
+        the frame's start (so only its changes matter); default :meth:`stable_dt`."""
+        return self.stable_dt(state)
+
     def frame_substeps(self, state: State, duration: float) -> int:
         """Equal substeps for an output frame of ``duration`` [s]: the fewest that keep
         below :meth:`stable_dt`."""

@@ -163,6 +163,13 @@ class SolverExplicit(Solver):
             dt = term.limit_dt(state, dt)
         return self.cfl_safety * dt
 
+    def refresh_dt(self, state: State) -> float:
+        """The element estimate alone [s] (no force terms): what the stepping loop follows
+        within a frame. The terms' bounds (the contact's Gershgorin bound queries the
+        surface BVH, five times the cost of the element pass) are taken once a frame, at
+        its start; the contact's margin (``dt_margin``) counts pairs about to touch."""
+        return self.cfl_safety * self.element_dt(state, self.model.bulk)
+
     # --- relaxation ------------------------------------------------------------------------
 
     def relax_probe(self, control: Control):

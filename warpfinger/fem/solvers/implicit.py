@@ -39,6 +39,16 @@ exhausted, an element that would invert, or no convergence within
 ``implicit_dt / 2^12``), and the current step becomes the half; after ``grow_after``
 steps without a failure it doubles, up to ``implicit_dt``.
 
+Convergence (``newton_tol``): the largest nodal out-of-balance force below tol times the
+reference force (the larger of the largest external nodal load and the largest
+out-of-balance force at the predictor x^ + c v^), or a full Newton step that moves no
+node by more than tol times the time step's motion. The second test is for contact: where
+a pair touches at an edge or a vertex of its triangle the tangent holds only the
+penalty's Gauss-Newton part (the distance's curvature k g / d is dropped to keep it
+positive semi-definite), and Newton converges linearly at a rate near 1 while the
+residual is already small (0.997 per iteration measured on the 6 mm finger at 7.2 kPa,
+with steps of 5e-10 m against a time step's motion of 1e-4 m).
+
 Modified Newton. A factorisation is kept while it keeps converging: the next iteration
 (also the first of the next step, when the inertia weight w is unchanged) solves with the
 factors of an earlier tangent, and the tangent is assembled and factored anew only where
@@ -267,7 +277,7 @@ class SolverImplicit(Solver):
         if self.static._min_volume_ratio(start)[0] <= 0.0:
             start = x.copy()
             start[fixed] = target[fixed]
-        y, failure = self._newton(start, *loads)
+        y, failure = self._newton(start, *loads, x)
         if y is None:
             return failure
         v_new = (y - x_hat) / c
@@ -279,8 +289,9 @@ class SolverImplicit(Solver):
 
     # --- Newton on the incremental potential ---------------------------------------------
 
-    def _newton(self, y: np.ndarray, pressure, f_const):
-        """(minimiser of E from ``y``, None) or (None, why it failed)."""
+    def _newton(self, y: np.ndarray, pressure, f_const, origin: np.ndarray):
+        """(minimiser of E from ``y``, None) or (None, why it failed); ``origin``: x_n, the
+        positions at the start of the time step (for the increment test)."""
         st, free = self.static, self.static.free
         r, pi = st.residual(y, pressure, f_const), st.energy(y, pressure, f_const)
         f_ext = np.abs(f_const)
@@ -331,6 +342,14 @@ class SolverImplicit(Solver):
                 if norm <= goal or (alpha * np.abs(d).max() <= 1e-12 * size
                                     and norm <= 1e-3 * f_ref):
                     # Converged, or at the residual's float64 floor (see SolverStatic).
+                    return y, None
+                if alpha == 1.0 and _peak(step) <= self.tol * _peak(y - origin):
+                    # The increment test: a full step that moves no node by more than tol
+                    # of the time step's motion. Where contact pairs touch at an edge or a
+                    # vertex the tangent lacks the distance's curvature k g / d (the
+                    # Gauss-Newton part only, SolverStatic), and Newton converges
+                    # linearly at a rate near 1 (measured 0.997 on the 6 mm finger at
+                    # 7.2 kPa) while the residual is already small.
                     return y, None
                 if norm > self.contraction * before:
                     self._factored = None

@@ -9,7 +9,9 @@ solvers); the solver's ``check`` runs every ``check_steps`` and
 at the end of the frame, which ends at t1 exactly.
 
 Within a frame a solver whose step is a stability limit (``follows_stable_dt``) has the
-estimate refreshed every ``interval`` steps: where it fell by more than ``dt_drift`` since
+estimate refreshed every ``interval`` steps (by ``refresh_dt``, a cheaper estimate taken
+relative to its value at the frame's start: for the explicit solver the element estimate
+alone, the force terms' bounds being evaluated once a frame): where it fell by more than ``dt_drift`` since
 the last refresh the interval halves (down to ``dt_refresh_min_steps``), else it doubles
 back (up to ``dt_refresh_steps``); and where it fell more than ``dt_drift`` below the
 substep, the rest of the frame is re-planned in equal substeps below it. A substep up to
@@ -61,6 +63,8 @@ class Stepper:
         follow = s.follows_stable_dt and not substeps
         if follow:
             estimate = s.stable_dt(state)
+            # Within the frame the solver's cheaper estimate is followed, scaled to this one.
+            scale = estimate / s.refresh_dt(state)
             left = max(1, math.ceil(span / estimate))
         else:
             left = int(substeps) if substeps else s.frame_substeps(state, span)
@@ -79,7 +83,7 @@ class Stepper:
             if self.step % s.check_steps == 0:
                 s.check(state, self.step, t)
             if follow and left > 0 and since >= self.interval:
-                estimate, since = self._refresh(state, estimate), 0
+                estimate, since = self._refresh(state, estimate, scale), 0
                 if estimate < (1.0 - s.dt_drift) * h:
                     # The body stiffened faster than the frame's plan allowed for: the
                     # rest of the frame in equal substeps below the new estimate.
@@ -92,9 +96,9 @@ class Stepper:
         s.check(state, self.step, end)
         return state, other
 
-    def _refresh(self, state, previous: float) -> float:
+    def _refresh(self, state, previous: float, scale: float) -> float:
         s = self.solver
-        new = s.stable_dt(state)
+        new = scale * s.refresh_dt(state)
         if new < (1.0 - s.dt_drift) * previous:
             self.interval = max(s.dt_refresh_min_steps, self.interval // 2)
         else:
