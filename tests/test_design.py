@@ -1,6 +1,6 @@
 """``warpfinger design``: a 2 x 2 study of wall thickness and bottom layer on the coarse mesh
 with tiny schedules, run in this process (the reference, a module fixture) and on a
-2-worker LocalCluster with a worker lost mid-design; resuming; bad input."""
+2-worker LocalCluster, also with a worker lost mid-design; resuming; bad input."""
 
 import csv
 import json
@@ -24,7 +24,8 @@ TINY = ["--set", "mesh.min_layers=1", "--max-size-mm", "8",
         "--set", "pressure.hold_s=0.005", "--set", "pressure.release_s=0.01",
         "--set", "pressure.random.duration_s=0.03", "--set", "pressure.random.step_min_s=0.01",
         "--set", "pressure.random.step_max_s=0.015", "--set", "pressure.random.ramp_s=0.005",
-        "--set", "pressure.random.level_max_kpa=10.0", "--set", "output.frame_rate_hz=400", "--max-sensors", "2", "--no-dashboard"]
+        "--set", "pressure.random.level_max_kpa=10.0", "--set", "output.frame_rate_hz=400",
+        "--max-sensors", "2", "--no-dashboard"]
 GRID = ["--vary", "geometry.wall_mm=2,2.5", "--vary", "geometry.bottom_mm=2:3:2"]
 IDS = ["d000", "d001", "d002", "d003"]
 
@@ -99,18 +100,24 @@ def test_best_json_names_the_best_design_per_k_and_the_report_its_figures(serial
     assert all(r["id"] in text for r in table)
 
 
-def test_two_workers_with_one_lost_mid_design_give_the_serial_numbers_bit_for_bit(
-        serial, tmp_path, monkeypatch, capsys, fresh_hash):
-    # One run for both properties (each costs minutes here): the worker that starts d001
-    # exits (os._exit); the scheduler runs d001 again on a worker, and every design's
-    # numbers are the in-process run's to the last bit.
+def test_two_workers_give_the_serial_numbers_bit_for_bit(serial, tmp_path, capsys,
+                                                          fresh_hash):
+    assert design(tmp_path / "dask", "--workers", "2", "--no-figures") == 0
+    assert simulated(tmp_path / "dask") == simulated(serial)
+    err = capsys.readouterr().err
+    assert "local cluster of 2 worker(s)" in err and "4/4 done" in err and "running" in err
+
+
+def test_a_worker_lost_mid_design_is_run_again_and_nothing_is_lost(serial, tmp_path,
+                                                                   monkeypatch, fresh_hash):
+    # The worker that starts d001 exits (os._exit) once; the scheduler runs d001 again.
     marker = tmp_path / "fired"
     monkeypatch.setenv(FAULT_ENV, f"d001:{marker}")
     assert design(tmp_path / "dask", "--workers", "2", "--no-figures") == 0
     assert marker.exists()
     assert simulated(tmp_path / "dask") == simulated(serial)
-    err = capsys.readouterr().err
-    assert "local cluster of 2 worker(s)" in err and "4/4 done" in err and "running" in err
+    assert sorted(p.name for p in (tmp_path / "dask" / "designs" / "d001").rglob("*")
+                  if p.name.startswith(".")) == []   # no temporary file left behind
     for i in IDS:
         assert json.loads((tmp_path / "dask" / "designs" / i / "design.json").read_text()
                           )["status"] == "ok"

@@ -288,7 +288,7 @@ def _markdown(records, keys, best, command, figures) -> str:
     f = best["fewest_sensors"]
     lines += ["", f"Fewest sensors reaching the target: {f['id']} with k = {f['k']} "
               f"(R^2 {f['r2_heldout']:.4f})." if f else
-              f"\nNo design reaches R^2 {best['target_r2']:g} with up to {kmax} sensors."]
+              f"No design reaches R^2 {best['target_r2']:g} with up to {kmax} sensors."]
     if figures:
         lines += ["", "## Figures", ""] + [f"![{n}]({n})" for n in figures]
     lines += ["", ("Per design: `designs/<id>/run/` (case files, docs/run-format.md), "
