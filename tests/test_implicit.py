@@ -153,7 +153,7 @@ def fitted_root(q, skip):
 
 @pytest.mark.parametrize("integrator", ["backward-euler", "bdf2"])
 def test_free_vibration_matches_the_integrators_amplification(integrator):
-    scene, model, solver = cantilever(integrator)
+    _, _, solver = cantilever(integrator)
     omega, phi = first_mode(solver)
     qh = 0.3                                      # omega_h h, above the required 0.1
     h = qh / omega
@@ -185,8 +185,8 @@ def test_free_vibration_matches_the_integrators_amplification(integrator):
 
 
 def test_a_failed_step_is_halved_and_the_step_grows_back(monkeypatch):
-    scene, model, solver = cantilever("bdf2", ["solver.implicit_dt_ms=40"])
-    omega, phi = first_mode(solver)
+    _, model, solver = cantilever("bdf2", ["solver.implicit_dt_ms=40"])
+    _, phi = first_mode(solver)
     original = SolverImplicit._attempt
     calls = []
 
@@ -220,9 +220,31 @@ def test_a_failed_step_is_halved_and_the_step_grows_back(monkeypatch):
     assert math.isclose(solver.stable_dt(a), 0.04, rel_tol=1e-8)
 
 
-def test_a_step_that_keeps_failing_stops_with_a_simulation_error(monkeypatch):
-    scene, model, solver = cantilever("backward-euler")
+def test_a_step_that_keeps_failing_is_crossed_explicitly(monkeypatch):
+    _, model, solver = cantilever("backward-euler")
     monkeypatch.setattr(SolverImplicit, "_attempt", lambda self, *a: "made to fail")
+    a, b = model.state(), model.state()
+    control = model.control()
+    dt_explicit = solver.relaxer.stable_dt(a)
+    solver.step(a, b, control, 0.01)
+    # Halving goes on until a half is at most explicit_fallback explicit steps; each such
+    # leaf is then taken by the explicit solver: 2^k leaves of 0.01 / 2^k s, k the first
+    # halving count with 0.01 / 2^k <= 64 dt_explicit.
+    k = max(0, math.ceil(math.log2(0.01 / (solver.explicit_fallback * dt_explicit))))
+    t = solver.totals
+    assert t["implicit_steps"] == 0 and t["step_halvings"] == 2 ** k - 1
+    leaf = 0.01 / 2 ** k
+    assert t["explicit_substeps"] == 2 ** k * math.ceil(leaf / dt_explicit)
+    # At rest with no load the explicit substeps keep the beam at rest, up to the float32
+    # force noise of the explicit step (high modes ringing at about 1e-8 m, explicit.py;
+    # measured 1.7e-8 m).
+    assert np.abs(b.positions() - model.rest_positions_np).max() <= 1e-7
+
+
+def test_without_the_explicit_fallback_a_failing_step_stops_the_run(monkeypatch):
+    _, model, solver = cantilever("backward-euler")
+    monkeypatch.setattr(SolverImplicit, "_attempt", lambda self, *a: "made to fail")
+    monkeypatch.setattr(solver, "explicit_fallback", 0)
     a, b = model.state(), model.state()
     with pytest.raises(SimulationError, match="made to fail.*12 halvings"):
         solver.step(a, b, model.control(), 0.01)
@@ -321,8 +343,8 @@ def test_quasi_static_frames_are_the_static_solvers():
 @pytest.mark.parametrize("override,fragment", [
     ("solver.implicit_dt_ms=0", "[solver] implicit_dt_ms = 0: must be > 0"),
     ("solver.implicit_dt_ms=-5", "[solver] implicit_dt_ms = -5: must be > 0"),
-    ('solver.integrator="rk4"', "[solver] integrator = 'rk4': must be one of 'bdf2', "
-                                "'backward-euler'"),
+    ('solver.integrator="rk4"',
+     "[solver] integrator = 'rk4': must be one of 'bdf2', 'backward-euler'"),
     ("solver.newton_tol=0", "[solver] newton_tol = 0: must be > 0"),
     ("solver.newton_max_iterations=0", "[solver] newton_max_iterations = 0: must be >= 1"),
 ])
@@ -344,8 +366,8 @@ def test_bad_settings_exit_2_with_one_line():
 
 def test_substrate_is_refused():
     scene = coarse_finger(["substrate.enabled=true"])
-    from warpfinger.fem.substrate import SubstrateStrip
     from warpfinger.fem.solvers.base import SolverTermError
+    from warpfinger.fem.substrate import SubstrateStrip
 
     model = build_model(scene, build_mesh(scene))
     with pytest.raises(SolverTermError, match="implicit.*substrate"):

@@ -46,7 +46,7 @@ def test_report_has_every_section_and_a_status_per_claim(study):
     positions = [text.index(s) for s in SECTIONS]
     assert positions == sorted(positions)
     ids = [c["id"] for c in summary["claims"]]
-    assert ids == ["3-z", "3-x", "5-lopo", "5-heldout-schedule", "2", "2-spacing", "3-bend",
+    assert ids == ["1", "3-z", "3-x", "5-lopo", "5-heldout-schedule", "2", "2-spacing", "3-bend",
                    "3-noise", "4"]
     for claim in summary["claims"] + summary["checks"]:
         assert claim["status"] in ("PASS", "FAIL", "N/A")

@@ -56,8 +56,8 @@ def test_registry_is_what_the_scene_and_the_cli_accept():
     for kind in SOLVERS:
         assert issubclass(solver_class(kind), Solver) and solver_class(kind).kind == kind
         assert load_scene("cantilever", [f'solver.kind="{kind}"']).solver.kind == kind
-    with pytest.raises(SceneError, match="'explicit', 'xpbd'"):
-        load_scene("cantilever", ['solver.kind="implicit"'])
+    with pytest.raises(SceneError, match="'explicit', 'xpbd', 'implicit'"):
+        load_scene("cantilever", ['solver.kind="verlet"'])
     import argparse
 
     from warpfinger.cli import simulate as cli_simulate

@@ -248,7 +248,7 @@ def test_scene_equilibrium_selects_the_method():
     runs = {}
     for extra in ([], ['solver.equilibrium="relax"'], ['solver.kind="xpbd"']):
         scene = load_scene("pneunet", coarse + extra)
-        runs[tuple(extra)] = CaseRunner(scene, build_mesh(scene), stream=None).equilibrium
+        runs[tuple(extra)] = CaseRunner(scene, build_mesh(scene), stream=None).equilibrium.name
     assert list(runs.values()) == ["newton", "relax", "relax"]
     scene = load_scene("pneunet", coarse + ['solver.kind="xpbd"', 'solver.equilibrium="newton"'])
     with pytest.raises(WarpfingerError, match="equilibrium"):

@@ -149,14 +149,16 @@ def test_strip_off_the_face_is_one_error(finger):
 
 def test_case_runner_bonds_the_films_only_when_enabled():
     from warpfinger.errors import WarpfingerError
+    from warpfinger.fem.solvers.base import term_named
     from warpfinger.run.simulate import CaseRunner
 
     for on in (False, True):
         scene = load_scene("pneunet", [*COARSE, f"substrate.enabled={str(on).lower()}"])
         runner = CaseRunner(scene, build_mesh(scene))
-        assert (runner.solver.substrate is not None) == on
+        strip = term_named(runner.solver.terms, "substrate")
+        assert (strip is not None) == on
         if on:
-            assert runner.solver.substrate.bar_count == runner.substrate.bar_count > 0
+            assert strip.bar_count == runner.substrate.bar_count > 0
     scene = load_scene("pneunet", [*COARSE, "substrate.enabled=true", "solver.kind=xpbd"])
     with pytest.raises(WarpfingerError, match=r"\[substrate\] enabled = true: the xpbd"):
         CaseRunner(scene, build_mesh(scene))

@@ -24,8 +24,8 @@ def runner_for(scene_name: str, overrides: list[str], kind: str):
     With the ``implicit`` kind registered the scene says so; otherwise the explicit
     runner's solver is swapped for :class:`SolverImplicit` on the same model and terms
     (the settle is the same Newton statics either way)."""
-    from warpfinger.geometry.mesher import build_mesh
     from warpfinger.fem.solvers.registry import SOLVERS
+    from warpfinger.geometry.mesher import build_mesh
     from warpfinger.run.simulate import CaseRunner
     from warpfinger.scene import load_scene
 
@@ -103,6 +103,7 @@ def main(argv=None):
                              "newton_iterations": s["newton_iterations"],
                              "factorizations": s["factorizations"],
                              "step_halvings": s["step_halvings"],
+                             "explicit_substeps": s["explicit_substeps"],
                              "min_step_ms": s["min_step_s"] * 1e3,
                              "tip_error": tip_error(ref, out)})
                 print(json.dumps(rows[-1]), flush=True)

@@ -35,9 +35,12 @@ to; the stepping loop (``stepping.py``) divides each output frame into equal sub
 longer than :meth:`SolverImplicit.stable_dt`, the current step, so a substep never crosses a
 frame's end. A step whose Newton solve fails (no descent direction, the line search
 exhausted, an element that would invert, or no convergence within
-``newton_max_iterations``) is retried as two half steps (recursively, down to
-``implicit_dt / 2^12``), and the current step becomes the half; after ``grow_after``
-steps without a failure it doubles, up to ``implicit_dt``.
+``newton_max_iterations``) is retried as two half steps (recursively), and the current
+step becomes the half; after ``grow_after`` steps without a failure it doubles, up to
+``implicit_dt``. A failed step no longer than ``explicit_fallback`` (64) explicit stable
+steps is taken by the explicit solver's substeps instead (contact kinks, where no step
+length lets Newton converge); the run stops only if halving goes on ``halvings_max`` (12)
+times without reaching that length.
 
 Convergence (``newton_tol``): the largest nodal out-of-balance force below tol times the
 reference force (the larger of the largest external nodal load and the largest
@@ -63,19 +66,26 @@ solver's on the same model; the checks and energies are the shared ones
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from warpfinger.errors import WarpfingerError
 from warpfinger.fem.model import Control, Model, State
 from warpfinger.fem.reference_numpy import pressure_forces
-from warpfinger.fem.solvers.base import (SimulationError, Solver, SolverTermError,
-                                         device_terms, term_named)
+from warpfinger.fem.solvers.base import (
+    SimulationError,
+    Solver,
+    SolverTermError,
+    device_terms,
+    term_named,
+)
 from warpfinger.fem.solvers.explicit import SolverExplicit
-from warpfinger.fem.solvers.linear import SingularSystem
+from warpfinger.fem.solvers.linear import SingularSystem, single_threaded_blas
 from warpfinger.fem.solvers.static import SolverStatic
 from warpfinger.fem.terms.inertia import Inertia
 
-__all__ = ["SolverImplicit", "INTEGRATORS", "bdf2_coefficients"]
+__all__ = ["INTEGRATORS", "SolverImplicit", "bdf2_coefficients"]
 
 INTEGRATORS = ("bdf2", "backward-euler")
 """The ``[solver] integrator`` values."""
@@ -134,6 +144,9 @@ class SolverImplicit(Solver):
     """Steps without a failure after which a halved step doubles again."""
     halvings_max: int = 12
     """A step is halved at most this often below ``implicit_dt`` before the run stops."""
+    explicit_fallback: int = 64
+    """A failed step no longer than this many explicit stable steps is taken by the
+    explicit solver instead of being halved (:meth:`_explicit_over`)."""
     contraction: float = 0.5
     """Modified Newton keeps a factorisation while each iteration reduces max |r| at least
     by this factor (linear convergence at that rate costs fewer factorisations than the
@@ -172,6 +185,7 @@ class SolverImplicit(Solver):
         """Current step [s] (:meth:`stable_dt`)."""
         self._run = 0
         self._x = self._v = self._prev = self._written = None
+        self._scratch_pair = None
         self._factored = None   # (inertia weight, augmented rows) of the kept factors
         self._totals = self._zero_counts()
         self._counts = self._zero_counts()
@@ -212,7 +226,7 @@ class SolverImplicit(Solver):
     @staticmethod
     def _zero_counts() -> dict:
         return {"implicit_steps": 0, "newton_iterations": 0, "factorizations": 0,
-                "step_halvings": 0, "min_step_s": float("inf")}
+                "step_halvings": 0, "min_step_s": float("inf"), "explicit_substeps": 0}
 
     def _count(self, **inc) -> None:
         for c in (self._counts, self._totals):
@@ -221,6 +235,7 @@ class SolverImplicit(Solver):
 
     # --- a step ----------------------------------------------------------------------------
 
+    @single_threaded_blas
     def step(self, state_in: State, state_out: State, control: Control, dt: float,
              damping: float | None = None) -> None:
         """Advance ``dt`` [s] from ``state_in`` into ``state_out`` (halving inside the step
@@ -229,7 +244,7 @@ class SolverImplicit(Solver):
         self._resume(state_in)
         pressure, f_const = self.static._loads(control)
         target = control.target.numpy().astype(np.float64)
-        self._advance(dt, (pressure, f_const), target, alpha, 0)
+        self._advance(dt, (pressure, f_const), target, alpha, 0, control)
         state_out.set_positions(self._x)
         state_out.particle_qd.assign(self._v.astype(np.float32))
         self._written = state_out.positions()
@@ -244,9 +259,11 @@ class SolverImplicit(Solver):
         if self._written is None or not np.array_equal(x, self._written):
             self._x, self._v, self._prev = x, state.velocities(), None
 
-    def _advance(self, h: float, loads, target, alpha: float, depth: int) -> None:
+    def _advance(self, h: float, loads, target, alpha: float, depth: int, control) -> None:
         failure = self._attempt(h, loads, target, alpha)
         if failure is None:
+            return
+        if self._explicit_over(h, control, alpha):
             return
         if depth >= self.halvings_max:
             raise SimulationError(
@@ -256,8 +273,35 @@ class SolverImplicit(Solver):
                 step=self._totals["implicit_steps"], time=0.0)
         self.h, self._run = min(self.h, 0.5 * h), 0
         self._count(step_halvings=1)
-        self._advance(0.5 * h, loads, target, alpha, depth + 1)
-        self._advance(0.5 * h, loads, target, alpha, depth + 1)
+        self._advance(0.5 * h, loads, target, alpha, depth + 1, control)
+        self._advance(0.5 * h, loads, target, alpha, depth + 1, control)
+
+    def _explicit_over(self, h: float, control: Control, alpha: float) -> bool:
+        """Take ``h`` [s] by the explicit solver's substeps if it is at most
+        ``explicit_fallback`` of them (True), else leave it (False).
+
+        Where Newton cannot converge at any step length (seen on the 6 mm finger at
+        10 kPa with walls in contact, down to 1.2 us; most likely a kink of the penalty
+        energy, where a vertex's nearest triangle switches or a pair comes and goes, so
+        that the residual cannot fall below the jump of the contact force) halving ends
+        at steps this short, and the explicit method, which needs no solve, crosses the
+        interval. The BDF2 history restarts after it.
+        """
+        if self._scratch_pair is None:
+            self._scratch_pair = (self.model.state(), self.model.state())
+        a, b = self._scratch_pair
+        a.set_positions(self._x)
+        a.particle_qd.assign(self._v.astype(np.float32))
+        dt = self.relaxer.stable_dt(a)
+        if h > self.explicit_fallback * dt:
+            return False
+        n = max(1, math.ceil(h / dt))
+        for _ in range(n):
+            self.relaxer.step(a, b, control, h / n, damping=alpha)
+            a, b = b, a
+        self._x, self._v, self._prev = a.positions(), a.velocities(), None
+        self._count(explicit_substeps=n)
+        return True
 
     def _attempt(self, h: float, loads, target, alpha: float) -> str | None:
         """One step of ``h`` [s] from the history; None on success (history advanced),

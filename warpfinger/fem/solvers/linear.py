@@ -22,12 +22,39 @@ refused like a singular one and the caller can shift the matrix and retry.
 from __future__ import annotations
 
 import ctypes
+import functools
 import weakref
 
 import numpy as np
 import scipy.sparse as sp
 
 from warpfinger.errors import WarpfingerError
+
+_THREADPOOLS = None
+
+
+def single_threaded_blas(method):
+    """Run ``method`` with the BLAS libraries held to one thread.
+
+    The Newton solves' dot products and dense reductions go through the BLAS; with more
+    than one thread its sums split in a way that can differ from call to call, and the
+    same solve then lands an ulp apart (measured after a thread limit had been set and
+    restored in the process). One thread costs nothing here (the reductions are vectors)
+    and makes every solve give the same bits, whatever the process's thread settings.
+    """
+
+    @functools.wraps(method)
+    def held(*args, **kwargs):
+        global _THREADPOOLS
+        if _THREADPOOLS is None:
+            from threadpoolctl import ThreadpoolController
+
+            _THREADPOOLS = ThreadpoolController()
+        with _THREADPOOLS.limit(limits=1, user_api="blas"):
+            return method(*args, **kwargs)
+
+    return held
+
 
 BACKWARD_ERROR_LIMIT = 1.0e-8
 """Largest componentwise backward error of an accepted solution [-]. A backward-stable

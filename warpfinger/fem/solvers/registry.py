@@ -14,6 +14,7 @@ import importlib
 SOLVERS: dict[str, str] = {
     "explicit": "warpfinger.fem.solvers.explicit:SolverExplicit",
     "xpbd": "warpfinger.fem.solvers.xpbd:SolverXPBD",
+    "implicit": "warpfinger.fem.solvers.implicit:SolverImplicit",
 }
 """``[solver] kind`` -> ``module:Class`` of a :class:`warpfinger.fem.solvers.base.Solver`."""
 

@@ -70,9 +70,9 @@ from warpfinger.fem.assembly import Assembler, block_indices
 from warpfinger.fem.model import Model, State, Control
 from warpfinger.fem.reference_numpy import ReferenceModel, pressure_forces
 from warpfinger.fem.terms import Clamp, Loads, model_terms
-from warpfinger.fem.terms.contact import closest_weights
+from warpfinger.fem.terms.contact import closest_weights  # noqa: F401 (re-exported)
 from warpfinger.fem.solvers.explicit import SimulationError, deviatoric_scheme
-from warpfinger.fem.solvers.linear import SingularSystem, make_linear_solver
+from warpfinger.fem.solvers.linear import SingularSystem, make_linear_solver, single_threaded_blas
 
 _H = 1.0e-30
 """Complex step [m]: far below any length, so Im f(x + i h) / h is f'(x) to rounding."""
@@ -409,6 +409,7 @@ class SolverStatic:
         k = int(np.argmin(ratio))
         return float(ratio[k]), k
 
+    @single_threaded_blas
     def solve(self, state: State, control: Control, tol: float = 1e-6, *,
               previous: Control | None = None, on_iteration=None) -> StaticResult:
         """Static equilibrium under ``control``, in place on ``state`` (zero velocity).
