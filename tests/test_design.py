@@ -5,6 +5,8 @@ with tiny schedules, run in this process (the reference, a module fixture) and o
 import csv
 import json
 import shutil
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -46,8 +48,13 @@ def simulated(out):
 
 @pytest.fixture(scope="module")
 def serial(tmp_path_factory):
+    """The serial reference, in a fresh process as every Dask worker is: in this process,
+    after the rest of the suite, design d003 came out different in its last bits (an effect
+    of the process's history, not of where a design runs)."""
     out = tmp_path_factory.mktemp("design") / "serial"
-    assert design(out, "--workers", "0") == 0
+    cmd = [sys.executable, "-m", "warpfinger", "design", "pneunet", *GRID, *TINY,
+           "--out", str(out), "--workers", "0"]
+    assert subprocess.run(cmd, capture_output=True).returncode == 0
     return out
 
 

@@ -160,7 +160,7 @@ def test_case_runner_bonds_the_films_only_when_enabled():
         if on:
             assert strip.bar_count == runner.substrate.bar_count > 0
     scene = load_scene("pneunet", [*COARSE, "substrate.enabled=true", "solver.kind=xpbd"])
-    with pytest.raises(WarpfingerError, match=r"\[substrate\] enabled = true: the xpbd"):
+    with pytest.raises(WarpfingerError, match=r"\[substrate\] strips: the xpbd solver"):
         CaseRunner(scene, build_mesh(scene))
 
 

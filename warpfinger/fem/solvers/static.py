@@ -336,23 +336,10 @@ class SolverStatic:
         return K, B
 
     def _edge_gradient(self):
-        """G (9 D x 3 n): the smoothed F_k of every edge domain, row 9 k + 3 i + j, as a
-        linear map of the positions (F_k[i, j] = sum_e w_ke sum_a x_a[i] dN_a/dX_j)."""
+        """G (9 D x 3 n): the edge domains' F_k as a linear map of the positions (the
+        deviatoric term's, :meth:`warpfinger.fem.terms.yeoh.YeohDeviatoric.edge_gradient`)."""
         if self._G is None:
-            ref, dom = self.ref, self.ref.domains
-            grads = np.concatenate([-ref.dm_inv.sum(axis=1, keepdims=True), ref.dm_inv],
-                                   axis=1)                               # (E, 4 nodes, 3 X)
-            # (E, 6 edges, 4 nodes, 3 i, 3 j)
-            vals = np.broadcast_to(dom.weight[:, :, None, None, None]
-                                   * grads[:, None, :, None, :], (len(ref.tets), 6, 4, 3, 3))
-            k = dom.tet_edges[:, :, None, None, None]
-            i = np.arange(3)[None, None, None, :, None]
-            j = np.arange(3)[None, None, None, None, :]
-            a = ref.tets[:, None, :, None, None]
-            rows = np.broadcast_to(9 * k + 3 * i + j, vals.shape).ravel()
-            cols = np.broadcast_to(3 * a + i, vals.shape).ravel()
-            self._G = sp.coo_matrix((vals.ravel(), (rows, cols)),
-                                    shape=(9 * dom.edge_count, self._shape[0])).tocsr()
+            self._G = next(t for t in self.terms if t.name == "yeoh").edge_gradient()
         return self._G
 
     def _edge_tangent(self, xt):
