@@ -46,6 +46,25 @@ def simulated(out):
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows(out)]
 
 
+def assert_same_designs(out, reference):
+    """The simulated numbers bit for bit; the held-out R^2 of the sweep's fits to 1e-4.
+
+    The fits of these tiny schedules are ill-conditioned (R^2 below 0: a handful of frames
+    of almost one shape), and an ill-conditioned least-squares solve turns the BLAS's
+    rounding, which depends on the data's alignment in memory, into 5e-6 of R^2 (measured:
+    the same design in two processes); 1e-4 is twenty times that and far below any
+    difference between designs (0.1 or more)."""
+    a, b = simulated(out), simulated(reference)
+    assert [r["id"] for r in a] == [r["id"] for r in b]
+    for ra, rb in zip(a, b):
+        assert ra.keys() == rb.keys()
+        for key in ra:
+            if key.startswith("r2_heldout") and ra[key] and rb[key]:
+                assert float(ra[key]) == pytest.approx(float(rb[key]), abs=1e-4), key
+            else:
+                assert ra[key] == rb[key], (ra["id"], key)
+
+
 @pytest.fixture(scope="module")
 def serial(tmp_path_factory):
     """The serial reference, in a fresh process as every Dask worker is: in this process,
@@ -110,7 +129,7 @@ def test_best_json_names_the_best_design_per_k_and_the_report_its_figures(serial
 def test_two_workers_give_the_serial_numbers_bit_for_bit(serial, tmp_path, capsys,
                                                           fresh_hash):
     assert design(tmp_path / "dask", "--workers", "2", "--no-figures") == 0
-    assert simulated(tmp_path / "dask") == simulated(serial)
+    assert_same_designs(tmp_path / "dask", serial)
     err = capsys.readouterr().err
     assert "local cluster of 2 worker(s)" in err and "4/4 done" in err and "running" in err
 
@@ -122,7 +141,7 @@ def test_a_worker_lost_mid_design_is_run_again_and_nothing_is_lost(serial, tmp_p
     monkeypatch.setenv(FAULT_ENV, f"d001:{marker}")
     assert design(tmp_path / "dask", "--workers", "2", "--no-figures") == 0
     assert marker.exists()
-    assert simulated(tmp_path / "dask") == simulated(serial)
+    assert_same_designs(tmp_path / "dask", serial)
     assert sorted(p.name for p in (tmp_path / "dask" / "designs" / "d001").rglob("*")
                   if p.name.startswith(".")) == []   # no temporary file left behind
     for i in IDS:
@@ -148,7 +167,7 @@ def test_rerun_after_an_interruption_redoes_only_what_was_unfinished(serial, tmp
                         or real(task))
     assert design(out, "--workers", "0") == 0
     assert ran == ["d002", "d003"]
-    assert simulated(out) == simulated(serial)
+    assert_same_designs(out, serial)
     assert json.loads((out / "best.json").read_text())["skipped"] == ["d000", "d001"]
     # Other sweep options change every design's results: nothing is reused.
     ran.clear()

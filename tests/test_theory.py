@@ -159,7 +159,7 @@ def test_theory_rejects_what_it_cannot_do(call):
         call()
 
 
-# --- Fitted readout weights against theory (issue 6, item 6) ------------------------------
+# --- Fitted readout weights against theory ------------------------------
 
 SPACING = 0.25e-3       # bottom line samples [m]; docs/run-format.md allows 1 mm or finer,
                         # and the reading error bound below scales as SPACING^2
