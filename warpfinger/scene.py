@@ -259,6 +259,9 @@ class MeshConfig:
     """Largest grid spacing [m]."""
     min_layers: int = _key("min_layers", int, rule=AT_LEAST_ONE, default=2)
     """Least number of elements through any wall."""
+    order: int = _key("order", int, rule=choice(1, 2), default=1)
+    """Element order: 1 (4-node linear tets) or 2 (10-node quadratic tets, edge midpoints
+    added to the linear mesh; docs/method.md, "Quadratic tetrahedra")."""
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -728,6 +731,9 @@ def _check_across(p):
         raise SceneError("[pressure]: a box beam has no cavity to pressurise")
     if p["pressure"] is not None and p["tip_load"] is not None:
         raise SceneError("[pressure] and [tip_load]: a scene is driven by one of them, not both")
+    if p["solver"].kind == "xpbd" and p["mesh"].order == 2:
+        _fail("mesh", "order", 2, "is not available with [solver] kind = \"xpbd\" (its "
+              "constraints are per linear element); use kind = \"explicit\" or \"implicit\"")
     contact = p["contact"]
     if isinstance(geo, PneuNetGeometry) and contact.enabled and contact.exclusion >= geo.gap:
         _fail("contact", "exclusion_mm", _mm(contact.exclusion),

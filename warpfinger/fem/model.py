@@ -161,7 +161,23 @@ class Model:
     fixed_mask_np: np.ndarray = field(repr=False)
     """Host copy of :attr:`fixed_mask`."""
     element: type[ElementFamily] = ELEMENT_FAMILIES[1]
-    """The element family of ``tet_indices`` (``warpfinger.fem.elements``; P1)."""
+    """The element family of ``tet_indices`` (``warpfinger.fem.elements``)."""
+    corner_count: int = 0
+    """Nodes that are element corners: nodes 0 .. corner_count - 1 (all nodes for P1;
+    the quadratic mesh numbers its edge nodes after them, ``geometry.mesh.elevate``)."""
+    qp_gradients_np: np.ndarray | None = field(default=None, repr=False)
+    """Quadratic elements: dN_a/dX at the element rule's points [1/m], (E, q, 10, 3),
+    float64 (``ElementFamily.rest_gradients``); None for P1."""
+    qp_weights_np: np.ndarray | None = field(default=None, repr=False)
+    """Quadratic elements: quadrature weight times det dX/dxi [m^3], (E, q)."""
+    qp_gradients: wp.array | None = None
+    """Device copy of ``qp_gradients_np``, (E * q * 10,) wp.vec3 (float32), or None."""
+    qp_weights: wp.array | None = None
+    """Device copy of ``qp_weights_np``, (E * q,) float32, or None."""
+    pressure_faces6: wp.array | None = None
+    """Quadratic elements: the 6-node cavity faces, (F6, 6) int32, or None."""
+    pressure_face6_cavity: wp.array | None = None
+    """Cavity id of each 6-node face, (F6,) int32, or None."""
 
     @property
     def mu0(self) -> float:
@@ -209,13 +225,13 @@ class Model:
     def set_point_load_at(self, points) -> None:
         """Spread the point force over material points [m], shape (n, 3), of the rest body.
 
-        Each point's share (1/n) goes to the nodes of the tet containing it with its
-        barycentric weights, so the force acts at the point, exactly for linear tets.
+        Each point's share (1/n) goes to the nodes of the tet containing it with the
+        element's shape functions at the point (the consistent nodal load of a point force).
         """
-        elems, bary = self.mesh.locator().locate(points)
+        elems, weights = self.mesh.locator().locate(points)
         nodes = self.mesh.tets[elems].ravel()
         uniq, inv = np.unique(nodes, return_inverse=True)
-        self.set_point_load(uniq, np.bincount(inv, weights=bary.ravel()))
+        self.set_point_load(uniq, np.bincount(inv, weights=weights.ravel()))
 
     def constrain(self, nodes, axes: str = "xyz") -> None:
         """Add constraints: hold ``axes`` of ``nodes`` at ``Control.target``.
@@ -257,17 +273,26 @@ def build_model(scene, mesh, device="cpu", load_points=None) -> Model:
     mat = scene.material
     points = np.asarray(mesh.points, dtype=np.float32).astype(np.float64)
     tets = np.ascontiguousarray(mesh.tets, dtype=np.int32)
-    dm = (points[tets[:, 1:]] - points[tets[:, :1]]).transpose(0, 2, 1)  # columns = edges
+    family = ELEMENT_FAMILIES[mesh.order]
+    corners = tets[:, :4]
+    dm = (points[corners[:, 1:]] - points[corners[:, :1]]).transpose(0, 2, 1)  # columns = edges
     det = np.linalg.det(dm)
     if tets.shape[0] and det.min() <= 0:
         bad = int(np.argmin(det))
         raise MeshError(f"tet {bad} has non-positive rest volume ({det[bad] / 6:.3e} m^3)")
     volume = det / 6.0
-    node_volume = np.bincount(tets.ravel(), weights=np.repeat(volume / 4, 4),
+    corner_count = int(corners.max(initial=-1)) + 1
+    node_volume = np.bincount(corners.ravel(), weights=np.repeat(volume / 4, 4),
                               minlength=len(points))
-    if np.any(node_volume <= 0):
-        raise MeshError(f"{int(np.sum(node_volume <= 0))} nodes belong to no tet")
-    mass = mat.density * node_volume
+    used = np.bincount(tets.ravel(), minlength=len(points)) > 0
+    if not np.all(used) or np.any(node_volume[:corner_count] <= 0):
+        raise MeshError(f"{int(np.sum(~used))} nodes belong to no tet")
+    if family.order == 1:
+        mass = mat.density * node_volume
+    else:
+        if np.any(node_volume[corner_count:] > 0):
+            raise MeshError("quadratic mesh: corner nodes must be numbered before edge nodes")
+        mass = family.lumped_mass(points, tets, mat.density)
     mask = np.zeros(len(points), dtype=np.int32)
     mask[np.asarray(mesh.fixed_nodes, dtype=np.int64)] = DOF_ALL
     faces = np.ascontiguousarray(mesh.pressure_faces, dtype=np.int32).reshape(-1, 3)
@@ -275,6 +300,20 @@ def build_model(scene, mesh, device="cpu", load_points=None) -> Model:
 
     def dev(a, dtype):
         return wp.array(a, dtype=dtype, device=device)
+
+    extra = {}
+    if family.order == 2:
+        xi, w = family.quadrature(family.quadrature_degree)
+        grads, jac = family.rest_gradients(points, tets, xi)
+        weights = jac * w[None, :]
+        f6 = np.ascontiguousarray(mesh.pressure_faces6, dtype=np.int32).reshape(-1, 6)
+        extra = dict(
+            qp_gradients_np=grads, qp_weights_np=weights,
+            qp_gradients=dev(grads.reshape(-1, 3).astype(np.float32), wp.vec3),
+            qp_weights=dev(weights.ravel().astype(np.float32), float),
+            pressure_faces6=dev(f6, wp.int32),
+            pressure_face6_cavity=dev(np.ascontiguousarray(mesh.pressure_face6_cavity,
+                                                           dtype=np.int32), wp.int32))
 
     model = Model(
         device=device, mesh=mesh, node_count=len(points), tet_count=len(tets),
@@ -294,7 +333,7 @@ def build_model(scene, mesh, device="cpu", load_points=None) -> Model:
         c10=float(mat.c10), c20=float(mat.c20), c30=float(mat.c30), bulk=float(mat.bulk),
         density=float(mat.density),
         rest_positions_np=points, node_mass_np=mass, tet_rest_volume_np=volume,
-        fixed_mask_np=mask, element=ELEMENT_FAMILIES[1])
+        fixed_mask_np=mask, element=family, corner_count=corner_count, **extra)
     if load_points is not None:
         model.set_point_load_at(load_points)
     return model

@@ -30,15 +30,19 @@ TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int6
 
 @dataclass(frozen=True, kw_only=True, eq=False)
 class TetMesh:
-    """A conforming linear tetrahedral mesh with its boundary data.
+    """A conforming tetrahedral mesh (linear or quadratic) with its boundary data.
 
     Attributes:
         points: Rest node positions [m], shape (node_count, 3), float64.
-        tets: Node indices, shape (tet_count, 4), int32, positively oriented.
+        tets: Node indices, shape (tet_count, 4) for linear tets or (tet_count, 10) for
+            quadratic ones (corners first, then edge midpoints in VTK order,
+            ``warpfinger.fem.elements.p2``), int32, positively oriented.
         surface_faces: Every boundary triangle, shape (surface_face_count, 3), int32,
-            wound outward from the solid.
+            wound outward from the solid; on a quadratic mesh each 6-node face appears as
+            its four flat triangles (what exports draw and contact touches).
         pressure_faces: Boundary triangles that receive chamber pressure, shape
-            (pressure_face_count, 3), int32, wound out of the solid (into the cavity).
+            (pressure_face_count, 3), int32, wound out of the solid (into the cavity);
+            flat triangles as ``surface_faces``.
         pressure_face_cavity: Cavity id of each pressure face, shape (pressure_face_count,),
             int32, ids ``0 .. cavity_count - 1``.
         fixed_nodes: Clamped node indices, shape (fixed_node_count,), int32, sorted.
@@ -46,6 +50,11 @@ class TetMesh:
             int32, sorted.
         cavity_count: Number of pressurised cavities.
         chamber_count: Number of chambers of the design (0 when unknown or none).
+        pressure_faces6: On a quadratic mesh, the 6-node cavity faces (F6, 6) the
+            pressure acts on (corners, then the midpoints of edges (0,1), (1,2), (2,0));
+            ``pressure_faces`` holds their four flat triangles each, face-major. None on a
+            linear mesh.
+        pressure_face6_cavity: Cavity id of each 6-node face, (F6,), or None.
     """
 
     points: np.ndarray
@@ -57,6 +66,8 @@ class TetMesh:
     bottom_nodes: np.ndarray
     cavity_count: int
     chamber_count: int = 0
+    pressure_faces6: np.ndarray | None = None
+    pressure_face6_cavity: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
 
     @property
@@ -66,6 +77,16 @@ class TetMesh:
     @property
     def tet_count(self) -> int:
         return int(self.tets.shape[0])
+
+    @property
+    def order(self) -> int:
+        """Polynomial order of the elements: 1 (4-node tets) or 2 (10-node tets)."""
+        return 2 if self.tets.shape[1] == 10 else 1
+
+    @property
+    def corner_tets(self) -> np.ndarray:
+        """The corner nodes of every tet, (tet_count, 4): the linear mesh under a quadratic one."""
+        return self.tets[:, :4]
 
     def tet_volumes(self) -> np.ndarray:
         """Signed rest volume of every tet [m^3], shape (tet_count,)."""
@@ -104,8 +125,9 @@ class TetMesh:
 
 
 def tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """Signed volumes ``det[b - a, c - a, d - a] / 6`` [m^3], shape (tet_count,)."""
-    p = points[tets]
+    """Signed volumes ``det[b - a, c - a, d - a] / 6`` [m^3], shape (tet_count,), of the
+    corner tetrahedra (exact for straight-sided quadratic tets too)."""
+    p = points[np.asarray(tets)[:, :4]]
     edges = p[:, 1:, :] - p[:, :1, :]
     return np.linalg.det(edges.transpose(0, 2, 1)) / 6.0
 
@@ -214,17 +236,19 @@ def split_cavities(points: np.ndarray, surface: np.ndarray) -> tuple[np.ndarray,
 
 
 class Locator:
-    """Maps material points of the rest body to an element and barycentric weights.
+    """Maps material points of the rest body to an element and interpolation weights.
 
-    A material point ``X`` lies in tet ``e`` with weights ``w`` (``w >= 0``, ``sum w = 1``)
-    when ``X = sum_i w_i X_i`` over the tet's nodes; any nodal field (current positions,
-    displacements) is then read at ``X`` as ``sum_i w_i u_i``, exact for linear tets.
+    A material point ``X`` lies in tet ``e`` with barycentric coordinates ``b`` (``b >= 0``,
+    ``sum b = 1``) of its corners; any nodal field (current positions, displacements) is
+    then read at ``X`` as ``sum_a w_a u_a`` over the element's nodes, with ``w_a`` the
+    element's shape functions at ``X``: ``w = b`` for linear tets, the ten quadratic shape
+    functions for 10-node tets (``warpfinger.fem.elements.p2``; some are negative).
     """
 
     def __init__(self, points: np.ndarray, tets: np.ndarray):
         self.points = np.asarray(points, dtype=np.float64)
         self.tets = np.asarray(tets)
-        p = self.points[self.tets]
+        p = self.points[self.tets[:, :4]]
         self._origin = p[:, 0]
         self._inverse = np.linalg.inv((p[:, 1:] - p[:, :1]).transpose(0, 2, 1))
         self._lo = p.min(axis=1)
@@ -232,7 +256,8 @@ class Locator:
         self._tol = 1e-9 * float(np.ptp(self.points, axis=0).max())
 
     def locate(self, material_points) -> tuple[np.ndarray, np.ndarray]:
-        """Element index (n,) int32 and weights (n, 4) of each point [m], shape (n, 3).
+        """Element index (n,) int32 and weights (n, k) of each point [m], shape (n, 3), k the
+        nodes per element (4 or 10).
 
         A point on a face shared by several tets gets the one where it lies deepest.
 
@@ -253,6 +278,10 @@ class Locator:
                 raise MeshError(f"material point ({mm}) mm is outside the rest body")
             elems[n] = cand[best]
             weights[n] = np.clip(w[best], 0.0, None) / np.clip(w[best], 0.0, None).sum()
+        if self.tets.shape[1] == 10:
+            from warpfinger.fem.elements.p2 import TetP2
+
+            return elems, TetP2.shape(weights[:, 1:])
         return elems, weights
 
     def interpolate(self, nodal: np.ndarray, elems: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -266,6 +295,57 @@ class Locator:
             The field at the points, shape (..., n, k).
         """
         return np.einsum("...nik,ni->...nk", nodal[..., self.tets[elems], :], weights)
+
+
+def elevate(mesh: TetMesh) -> TetMesh:
+    """The quadratic (10-node) mesh of a linear one: a node at every edge midpoint.
+
+    Corner nodes keep their indices (node i of ``mesh`` is node i of the result) and the
+    midpoints follow, in the order of the sorted unique edges, so the numbering is
+    reproducible. A midpoint is clamped (or on the bottom face) when both ends of its edge
+    are: the clamp rules are convex regions (a half-space or a box) and the bottom a
+    plane. Exact for straight-sided tets, which every built-in geometry has.
+    """
+    from warpfinger.fem.elements.p2 import EDGES, TetP2
+
+    if mesh.order != 1:
+        raise MeshError("elevate: the mesh is already quadratic")
+    tets = np.asarray(mesh.tets, dtype=np.int64)
+    n = mesh.node_count
+    pairs = np.sort(tets[:, list(EDGES)], axis=2)                       # (T, 6, 2)
+    keys = pairs[..., 0] * n + pairs[..., 1]
+    uniq, inverse = np.unique(keys.ravel(), return_inverse=True)
+    ends = np.column_stack([uniq // n, uniq % n])
+    points = np.concatenate([mesh.points, 0.5 * (mesh.points[ends[:, 0]]
+                                                 + mesh.points[ends[:, 1]])])
+    tets10 = np.concatenate([tets, n + inverse.reshape(-1, 6)], axis=1).astype(np.int32)
+
+    def midpoint_of(a, b):
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        return n + np.searchsorted(uniq, lo.astype(np.int64) * n + hi)
+
+    def faces6(faces):
+        f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+        mids = [midpoint_of(f[:, i], f[:, j]) for i, j in ((0, 1), (1, 2), (2, 0))]
+        return np.column_stack([f, *mids]).astype(np.int32)
+
+    def both_ends(nodes):
+        flag = np.zeros(n, dtype=bool)
+        flag[np.asarray(nodes, dtype=np.int64)] = True
+        extra = n + np.flatnonzero(flag[ends[:, 0]] & flag[ends[:, 1]])
+        return np.concatenate([np.asarray(nodes, dtype=np.int64), extra]).astype(np.int32)
+
+    surface6 = faces6(mesh.surface_faces)
+    pressure6 = faces6(mesh.pressure_faces)
+    cavity = np.asarray(mesh.pressure_face_cavity, dtype=np.int32)
+    return TetMesh(points=points, tets=tets10,
+                   surface_faces=TetP2.flat_triangles(surface6).astype(np.int32),
+                   pressure_faces=TetP2.flat_triangles(pressure6).astype(np.int32),
+                   pressure_face_cavity=np.repeat(cavity, 4),
+                   fixed_nodes=np.sort(both_ends(mesh.fixed_nodes)),
+                   bottom_nodes=np.sort(both_ends(mesh.bottom_nodes)),
+                   cavity_count=mesh.cavity_count, chamber_count=mesh.chamber_count,
+                   pressure_faces6=pressure6, pressure_face6_cavity=cavity)
 
 
 def save_mesh(mesh: TetMesh, path) -> Path:
@@ -283,7 +363,10 @@ def save_mesh(mesh: TetMesh, path) -> Path:
                     pressure_face_cavity=mesh.pressure_face_cavity,
                     fixed_nodes=mesh.fixed_nodes, bottom_nodes=mesh.bottom_nodes,
                     cavity_count=np.int32(mesh.cavity_count),
-                    chamber_count=np.int32(mesh.chamber_count))
+                    chamber_count=np.int32(mesh.chamber_count),
+                    **({} if mesh.pressure_faces6 is None else {
+                        "pressure_faces6": mesh.pressure_faces6,
+                        "pressure_face6_cavity": mesh.pressure_face6_cavity}))
         else:
             _write_vtu(mesh, tmp)
     return path
@@ -294,7 +377,8 @@ def _write_vtu(mesh: TetMesh, path: Path) -> None:
 
     fixed = np.zeros(mesh.node_count, dtype=np.int32)
     fixed[mesh.fixed_nodes] = 1
-    cells = [("tetra", mesh.tets), ("triangle", mesh.pressure_faces)]
+    cells = [("tetra10" if mesh.order == 2 else "tetra", mesh.tets),
+             ("triangle", mesh.pressure_faces)]
     cavity = [np.full(mesh.tet_count, -1, dtype=np.int32), mesh.pressure_face_cavity]
     meshio.write(str(path), meshio.Mesh(mesh.points, cells, point_data={"fixed": fixed},
                                         cell_data={"cavity_id": cavity}), file_format="vtu")

@@ -34,10 +34,18 @@ def read_tets(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
             m = meshio.read(str(path))
             blocks = [c.data for c in m.cells if c.type == "tetra"]
-            if not blocks:
+            quad = [c.data for c in m.cells if c.type == "tetra10"]
+            if not blocks and not quad:
                 kinds = sorted({c.type for c in m.cells})
-                raise MeshError(f"'{path}' has no linear tetrahedra (cell types: {kinds})")
-            points, tets = np.asarray(m.points, float), np.concatenate(blocks)
+                raise MeshError(f"'{path}' has no tetrahedra (cell types: {kinds})")
+            points = np.asarray(m.points, float)
+            if quad:
+                # meshio gives tetra10 in VTK node order (it reorders gmsh's 8 and 9).
+                tets = np.concatenate(quad)
+                _check_straight(points, tets, path)
+                tets = np.concatenate(blocks + [tets[:, :4]]) if blocks else tets[:, :4]
+            else:
+                tets = np.concatenate(blocks)
         else:
             raise MeshError(f"cannot read mesh '{path}': the extension must be .msh, .vtu or .npz")
     except MeshError:
@@ -52,6 +60,25 @@ def read_tets(path: Path) -> tuple[np.ndarray, np.ndarray]:
         raise MeshError(f"'{path}': tet node indices must lie in 0 .. {len(points) - 1}")
     used, tets = np.unique(tets, return_inverse=True)
     return points[used], tets.reshape(-1, 4).astype(np.int32)
+
+
+def _check_straight(points: np.ndarray, tets10: np.ndarray, path) -> None:
+    """Refuse 10-node tets whose edge nodes are off their edges' midpoints: warpfinger
+    rebuilds the quadratic nodes from the corners (``[mesh] order = 2``)."""
+    from warpfinger.fem.elements.p2 import EDGES
+
+    if tets10.size == 0 or tets10.min() < 0 or tets10.max() >= len(points):
+        raise MeshError(f"'{path}': tet node indices must lie in 0 .. {len(points) - 1}")
+    ends = np.asarray(EDGES)
+    mid = 0.5 * (points[tets10[:, ends[:, 0]]] + points[tets10[:, ends[:, 1]]])
+    off = np.linalg.norm(points[tets10[:, 4:]] - mid, axis=2)
+    scale = float(np.ptp(points, axis=0).max())
+    if off.max(initial=0.0) > 1e-6 * scale:
+        e = int(np.argmax(off.max(axis=1)))
+        raise MeshError(f"'{path}': 10-node tet {e} has an edge node "
+                        f"{off[e].max() / scale:.1e} of the mesh size off its edge's "
+                        "midpoint; curved quadratic tets are not supported (warpfinger "
+                        "rebuilds edge nodes from the corners with [mesh] order = 2)")
 
 
 def _check_duplicates(points: np.ndarray, path) -> None:

@@ -113,15 +113,20 @@ def build_mesh(scene, *, max_size: float | None = None) -> TetMesh:
     from warpfinger.geometry.boxes import beam_solid, pneunet_solid, with_x_planes
     from warpfinger.geometry.mesh_import import import_mesh
 
+    from warpfinger.geometry.mesh import elevate
+
     geo, mask = scene.geometry, clamp_mask(scene.clamp)
+    order = getattr(scene.mesh, "order", 1)
     if geo.kind == "import":
-        return import_mesh(geo, mask)
+        mesh = import_mesh(geo, mask)
+        return elevate(mesh) if order == 2 and mesh.order == 1 else mesh
     solid = pneunet_solid(geo) if geo.kind == "pneunet" else beam_solid(geo)
     if scene.clamp.length is not None:
         # The clamp edge on a grid plane: the clamp is a face of elements, not a staircase.
         solid = with_x_planes(solid, [scene.clamp.length])
     h = scene.mesh.max_size if max_size is None else max_size
-    return mesh_solid(solid, max_size=h, min_layers=scene.mesh.min_layers, clamp=mask)
+    mesh = mesh_solid(solid, max_size=h, min_layers=scene.mesh.min_layers, clamp=mask)
+    return elevate(mesh) if order == 2 else mesh
 
 
 def expected_volumes(scene) -> tuple[float, float] | None:

@@ -2,8 +2,9 @@
 
 from warpfinger.fem.elements.base import ElementFamily
 from warpfinger.fem.elements.p1 import TetP1
+from warpfinger.fem.elements.p2 import TetP2
 
-ELEMENT_FAMILIES: dict[int, type[ElementFamily]] = {1: TetP1}
+ELEMENT_FAMILIES: dict[int, type[ElementFamily]] = {1: TetP1, 2: TetP2}
 """Element family of each order."""
 
 
