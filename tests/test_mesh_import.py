@@ -116,7 +116,7 @@ def test_surface_only_mesh_is_refused(pneunet_tables, tmp_path):
 
     path = tmp_path / "tri.vtu"
     meshio.write(str(path), meshio.Mesh(np.eye(3), [("triangle", np.array([[0, 1, 2]]))]))
-    with pytest.raises(MeshError, match="no linear tetrahedra"):
+    with pytest.raises(MeshError, match="has no tetrahedra"):
         build_mesh(import_scene(pneunet_tables, path))
 
 
