@@ -44,7 +44,39 @@ import numpy as np
 import warp as wp
 
 from warpfinger.errors import MeshError
+from warpfinger.fem.elements.p2 import SUB_TETS, TetP2
 from warpfinger.kernels import contact as kc
+
+SUB_TET_COUNT = len(SUB_TETS)
+"""Linear sub-tets per quadratic element (8)."""
+
+
+def linear_tets(tets: np.ndarray) -> np.ndarray:
+    """The linear tets that tile the elements ``tets``: (T, 4) for 4-node tets (themselves),
+    (8 T, 4) element-major for 10-node ones (``TetP2.sub_tets``), positively oriented
+    when the elements are (at rest)."""
+    tets = np.asarray(tets)
+    return tets if tets.shape[1] == 4 else TetP2.sub_tets(tets)
+
+
+def linear_tet_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed volumes det[x1 - x0, x2 - x0, x3 - x0] / 6 [m^3] of :func:`linear_tets` at node
+    ``points`` (N, 3), shape (T,) or (T, 8) for quadratic elements."""
+    lin = linear_tets(tets)
+    p = np.asarray(points, dtype=np.float64)[lin]
+    vol = np.linalg.det(np.swapaxes(p[:, 1:] - p[:, :1], 1, 2)) / 6.0
+    return vol if np.asarray(tets).shape[1] == 4 else vol.reshape(-1, SUB_TET_COUNT)
+
+
+def inverted_elements(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Elements with a linear (sub-)tet of non-positive volume at node ``points`` [m]
+    (sorted indices): the inversion check of both element orders. A 4-node tet is
+    inverted when its own volume is <= 0; a 10-node one when any of its eight sub-tets'
+    is (the straight-sided sub-tets of the nodes; the element's map is then folded or
+    about to fold there)."""
+    vol = linear_tet_volumes(points, tets)
+    bad = vol <= 0.0 if vol.ndim == 1 else np.any(vol <= 0.0, axis=1)
+    return np.flatnonzero(bad)
 
 
 class ContactPenalty:
@@ -52,7 +84,8 @@ class ContactPenalty:
 
     Args:
         model: The :class:`~warpfinger.fem.model.Model`; its ``mesh.surface_faces`` (wound
-            outward) are the contact surface.
+            outward) are the contact surface (for quadratic elements the four flat
+            sub-triangles of each 6-node face, so edge nodes are contact vertices too).
         thickness: Contact thickness delta [m]: vertices closer than this to a triangle are
             pushed away.
         area_stiffness: kappa [Pa/m]; default ``stiffness_factor * K / thickness``.
@@ -290,9 +323,19 @@ class ContactPenalty:
         a vertex counts as inside when all four barycentric coordinates exceed 1e-5,
         about 10 nm in a 1 mm tet, well above float32 rounding and below any overlap
         that matters.
+
+        Quadratic (10-node) elements are tested through their eight linear sub-tets
+        (:func:`linear_tets`): they tile the element without overlap and every node is a
+        vertex of some of them, so at rest no node is strictly inside one (all depths 0),
+        and a node pushed through the far face of one of its own sub-tets (an inverted
+        sub-tet, its element folding) lands strictly inside a sub-tet that is not its own,
+        of its element or a neighbour, unless it leaves the body. The corner tet alone
+        would not do: a surface edge node bowed inward by a smooth, valid deformation lies
+        inside its own element's corner tet. The tet returned is the element (sub-tet // 8).
         """
-        d, n = self.model.device, self.model.tet_count
-        tets = self.model.tet_indices
+        d = self.model.device
+        tets = self._linear_tets()
+        n = int(tets.shape[0])
         bvh = self._scratch.get("tet_bvh")
         if bvh is None:
             lowers = wp.zeros(n, dtype=wp.vec3, device=d)
@@ -314,7 +357,21 @@ class ContactPenalty:
                           tets, self._nodes, 1.0e-5, self.mesh.id, self._points, self._rest,
                           self._tris, float(radius), self.exclusion],
                   outputs=[inside, depth], device=d)
-        return inside.numpy().copy(), depth.numpy().astype(np.float64)
+        inside = inside.numpy().copy()
+        if self.model.tet_indices.shape[1] != 4:
+            inside = np.where(inside >= 0, inside // SUB_TET_COUNT, -1).astype(inside.dtype)
+        return inside, depth.numpy().astype(np.float64)
+
+    def _linear_tets(self) -> wp.array:
+        """The model's tets as linear ones on the device, (T, 4): themselves for P1, the
+        eight sub-tets of each element for P2 (:func:`linear_tets`), built once."""
+        if self.model.tet_indices.shape[1] == 4:
+            return self.model.tet_indices
+        if "linear_tets" not in self._scratch:
+            self._scratch["linear_tets"] = wp.array(
+                linear_tets(self.model.tet_indices.numpy()).astype(np.int32), dtype=wp.int32,
+                device=self.model.device)
+        return self._scratch["linear_tets"]
 
     def penetration(self, state) -> float:
         """Deepest pass-through [m] of any surface vertex, 0 when none (:meth:`pass_through`)."""

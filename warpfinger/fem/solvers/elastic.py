@@ -6,7 +6,10 @@ scheme only), then ``tet_force_metric_kernel`` (deviatoric Yeoh + volumetric pre
 per-tet rest constants M = Dm^-1 Dm^-T, V0 in :func:`tet_metric`, never forming F); or, for
 edge-smoothed deviatoric strain (``deviatoric = "edge"``, ``warpfinger.fem.smoothing``),
 F_e into the edge sums with the nodal volumes (pass A), P per edge (pass B) and the tet
-forces from the mean of the edges' P (pass C). The explicit solver records these launches
+forces from the mean of the edges' P (pass C). Quadratic tets (``model.element.order == 2``)
+take ``warpfinger.kernels.fem_p2`` instead: the corner volumes (pass A), the element forces
+over the four quadrature points, and pressure on the curved 6-node cavity faces; there only
+``deviatoric = "element"`` and ``volumetric = "nodal"`` exist. The explicit solver records these launches
 into its step; XPBD reads the same forces for residuals and the clamp reaction; both report
 the same energies.
 """
@@ -16,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import warp as wp
 
-from warpfinger.kernels import fem
+from warpfinger.kernels import fem, fem_p2
 from warpfinger.fem.model import Control, Model, State
 from warpfinger.fem.smoothing import edge_domains
 
@@ -73,11 +76,15 @@ class ElasticForces:
             raise ValueError(f"deviatoric = {deviatoric!r}: must be 'edge' or 'element'")
         self.model, self.volumetric, self.deviatoric = model, volumetric, deviatoric
         d = model.device
+        self.quadratic = model.element.order == 2
+        self.domains = None
+        if self.quadratic:
+            self._init_p2(model)
+            return
         self.metric = wp.array(tet_metric(model), dtype=fem.TetMetric, device=d)
         self.node_inv_rest_volume = wp.array(
             (1.0 / model.node_rest_volume.numpy().astype(np.float64)).astype(np.float32),
             dtype=float, device=d)
-        self.domains = None
         if deviatoric == "edge":
             self.domains = dom = edge_domains(model.mesh.tets, model.tet_rest_volume_np)
             self.tet_edges = wp.array(dom.tet_edges.astype(np.int32), dtype=wp.int32, device=d)
@@ -85,6 +92,32 @@ class ElasticForces:
             self.edge_volume = wp.array(dom.volume.astype(np.float32), dtype=float, device=d)
             self.edge_F = wp.zeros(dom.edge_count, dtype=wp.mat33, device=d)
             self.edge_P = wp.zeros(dom.edge_count, dtype=wp.mat33, device=d)
+
+    def _init_p2(self, model: Model) -> None:
+        """Rule tables of the quadratic kernels (``kernels.fem_p2``); edge and element-volume
+        schemes refused (linear tets only)."""
+        if self.deviatoric == "edge":
+            raise ValueError("deviatoric = 'edge' (edge-smoothed strain) is for linear tets "
+                             "only; use 'element' (or 'auto') with mesh.order = 2")
+        if self.volumetric != "nodal":
+            raise ValueError(f"volumetric = {self.volumetric!r} is for linear tets only; "
+                             "quadratic tets (mesh.order = 2) use 'nodal' (corner-averaged J)")
+        from warpfinger.fem.elements.p2 import TRIANGLE_RULE_DEGREE_4, triangle6_shape
+
+        d = model.device
+        xi, _ = model.element.quadrature(model.element.quadrature_degree)
+        bary = np.column_stack([1.0 - xi.sum(axis=1), xi])  # bary[q, c] = L_c(xi_q)
+        self.bary = wp.mat44(*bary.astype(np.float32).ravel())
+        V = model.node_rest_volume.numpy().astype(np.float64)
+        inv = np.zeros_like(V)
+        np.divide(1.0, V, out=inv, where=V > 0)  # edge nodes carry no volume: 0
+        self.node_inv_rest_volume = wp.array(inv.astype(np.float32), dtype=float, device=d)
+        uv, w = TRIANGLE_RULE_DEGREE_4
+        N, Nu, Nv = triangle6_shape(uv)
+        self.tri = [wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=float, device=d)
+                    for a in (N, Nu, Nv, w)]
+        self.face6_count = (0 if model.pressure_faces6 is None
+                            else int(model.pressure_faces6.shape[0]))
 
     def zero_scratch(self, state: State, elastic: bool = True) -> None:
         """Zero what the launches accumulate into: the forces, nodal volumes, edge sums."""
@@ -107,6 +140,24 @@ class ElasticForces:
                 cmds.append(cmd)
 
         vol = _VOLUMETRIC[self.volumetric]
+        if self.quadratic:
+            if elastic:
+                launch(fem_p2.p2_volume_scatter_kernel, m.tet_count,
+                       [state.particle_q, state.particle_q_lo, m.tet_indices, m.qp_gradients,
+                        m.qp_weights, self.bary], [state.node_volume])
+                launch(fem_p2.p2_force_kernel, m.tet_count,
+                       [state.particle_q, state.particle_q_lo, m.tet_indices, m.qp_gradients,
+                        m.qp_weights, self.bary, state.node_volume, self.node_inv_rest_volume,
+                        m.c10, m.c20, m.c30, m.bulk], [state.particle_f])
+            if control is not None and self.face6_count:
+                launch(fem_p2.p2_pressure_force_kernel, self.face6_count,
+                       [state.particle_q, state.particle_q_lo, m.pressure_faces6,
+                        m.pressure_face6_cavity, control.pressure, *self.tri],
+                       [state.particle_f])
+            if control is not None and m.load_node_count:
+                launch(fem.point_load_kernel, m.load_node_count,
+                       [m.load_nodes, m.load_weights, control.point_force], [state.particle_f])
+            return cmds
         if elastic and self.domains is not None:
             launch(fem.tet_gradient_scatter_kernel, m.tet_count,
                    [state.particle_q, state.particle_q_lo, m.tet_indices, m.tet_dm_inv,
@@ -149,6 +200,8 @@ class ElasticForces:
         """
         m = self.model
         d = m.device
+        if self.quadratic:
+            return self._energies_p2(state)
         e_tet = wp.zeros(m.tet_count, dtype=float, device=d)
         smoothed = self.domains is not None
         # Edge scheme: the per-tet kernel gives the element volume term only (C_i0 = 0).
@@ -178,11 +231,36 @@ class ElasticForces:
             wp.launch(fem.node_volume_energy_kernel, dim=m.node_count,
                       inputs=[vol, m.node_rest_volume, m.bulk], outputs=[e_node], device=d)
             elastic += float(np.sum(e_node.numpy(), dtype=np.float64))
+        return {"elastic": elastic, **self._kinetic_gravity(state)}
+
+    def _energies_p2(self, state: State) -> dict[str, float]:
+        """:meth:`energies` of quadratic tets: sum_e sum_q w_eq W_dev(F_eq) plus the
+        corner-averaged volumetric sum_c V_c U(v_c / V_c) (``kernels.fem_p2``)."""
+        m = self.model
+        d = m.device
+        e_tet = wp.zeros(m.tet_count, dtype=float, device=d)
+        wp.launch(fem_p2.p2_energy_kernel, dim=m.tet_count,
+                  inputs=[state.particle_q, state.particle_q_lo, m.tet_indices, m.qp_gradients,
+                          m.qp_weights, m.c10, m.c20, m.c30], outputs=[e_tet], device=d)
+        vol = wp.zeros(m.node_count, dtype=float, device=d)
+        wp.launch(fem_p2.p2_volume_scatter_kernel, dim=m.tet_count,
+                  inputs=[state.particle_q, state.particle_q_lo, m.tet_indices, m.qp_gradients,
+                          m.qp_weights, self.bary], outputs=[vol], device=d)
+        e_node = wp.zeros(m.corner_count, dtype=float, device=d)
+        wp.launch(fem.node_volume_energy_kernel, dim=m.corner_count,  # corners: 0 .. n - 1
+                  inputs=[vol, m.node_rest_volume, m.bulk], outputs=[e_node], device=d)
+        elastic = (float(np.sum(e_tet.numpy(), dtype=np.float64))
+                   + float(np.sum(e_node.numpy(), dtype=np.float64)))
+        return {"elastic": elastic, **self._kinetic_gravity(state)}
+
+    def _kinetic_gravity(self, state: State) -> dict[str, float]:
+        """Kinetic energy and gravitational potential -sum_a m_a g . x_a [J]."""
+        m = self.model
+        d = m.device
         e_kin = wp.zeros(m.node_count, dtype=float, device=d)
         wp.launch(fem.kinetic_energy_kernel, dim=m.node_count,
                   inputs=[state.particle_qd, m.node_mass], outputs=[e_kin], device=d)
         x = state.positions()
         g = np.array(m.gravity, dtype=np.float64)
-        return {"elastic": elastic,
-                "kinetic": float(np.sum(e_kin.numpy(), dtype=np.float64)),
+        return {"kinetic": float(np.sum(e_kin.numpy(), dtype=np.float64)),
                 "gravity": float(-np.sum(m.node_mass_np * (x @ g)))}

@@ -213,7 +213,9 @@ class SolverStatic:
         self._contact_term = next((t for t in self.terms if t.name == "contact"), None)
         self._G = None  # edge scheme: F_k = G x, built at the first tangent
         self._indices = None  # sparsity patterns, built at the first tangent (2.3 kB / tet)
-        self._node_stiffness = ref.bulk / ref.node_rest_volume           # d^2 E / d v_a^2
+        vol = next((t for t in self.terms if hasattr(t, "node_stiffness")), None)
+        self._node_stiffness = (vol.node_stiffness if vol is not None     # d^2 E / d v_a^2
+                                else ref.bulk / ref.node_rest_volume)
         self._shape = (3 * n, 3 * n)
         self.continuations = 0
         """Solves that passed a limit point by pseudo-transient continuation."""
@@ -389,6 +391,17 @@ class SolverStatic:
     # --- the solve ---------------------------------------------------------------------
 
     def _min_volume_ratio(self, x):
+        """(least current / rest volume over the linear tets, its element): the elements
+        themselves, or for quadratic ones their eight linear sub-tets (element = sub // 8)."""
+        if self.ref.tets.shape[1] == 10:
+            sub = self.family.sub_tets(self.ref.tets)
+            xs, Xs = x[sub], self.model.rest_positions_np[sub]
+            es, Es = xs[:, 1:] - xs[:, :1], Xs[:, 1:] - Xs[:, :1]
+            v = np.einsum("ij,ij->i", es[:, 0], np.cross(es[:, 1], es[:, 2]))
+            V = np.einsum("ij,ij->i", Es[:, 0], np.cross(Es[:, 1], Es[:, 2]))
+            ratio = v / V
+            k = int(np.argmin(ratio))
+            return float(ratio[k]), k // 8
         xt = x[self.ref.tets]
         e = xt[:, 1:] - xt[:, :1]
         v = np.einsum("ij,ij->i", e[:, 0], np.cross(e[:, 1], e[:, 2])) / 6.0

@@ -11,15 +11,22 @@ from warpfinger.fem.terms.gravity import Gravity
 from warpfinger.fem.terms.inertia import Inertia
 from warpfinger.fem.terms.point_load import PointLoad
 from warpfinger.fem.terms.pressure import FollowerPressure
+from warpfinger.fem.terms.pressure_curved import FollowerPressureCurved
+from warpfinger.fem.terms.quadrature import QuadraturePoints
 from warpfinger.fem.terms.substrate import Substrate
 from warpfinger.fem.terms.volumetric import VolumetricElement, VolumetricNodal
+from warpfinger.fem.terms.volumetric_corner import VolumetricCorner
 from warpfinger.fem.terms.yeoh import YeohDeviatoric
+from warpfinger.fem.terms.yeoh_qp import YeohDeviatoricQP
 
 TERMS: dict[str, type[EnergyTerm]] = {
     "yeoh": YeohDeviatoric,
     "volumetric-element": VolumetricElement,
     "volumetric-nodal": VolumetricNodal,
     "pressure": FollowerPressure,
+    "yeoh-qp": YeohDeviatoricQP,
+    "volumetric-corner": VolumetricCorner,
+    "pressure-curved": FollowerPressureCurved,
     "gravity": Gravity,
     "point-load": PointLoad,
     "contact": Contact,
@@ -32,11 +39,26 @@ TERMS: dict[str, type[EnergyTerm]] = {
 def model_terms(model, ref, family, *, contact=None, substrate=None) -> list[EnergyTerm]:
     """The terms of ``model``: deviatoric Yeoh, the volumetric scheme of ``ref``, pressure
     (if the model has cavity faces), gravity, the point load (if it has load nodes),
-    contact and substrate (if given: a ``ContactPenalty``, a ``SubstrateStrip``)."""
-    terms = [TERMS["yeoh"](family, ref),
-             TERMS["volumetric-nodal" if ref.nodal else "volumetric-element"](family, ref)]
-    if len(ref.faces):
-        terms.append(TERMS["pressure"](family, ref, model))
+    contact and substrate (if given: a ``ContactPenalty``, a ``SubstrateStrip``).
+
+    Quadratic elements take the quadrature-point terms: Yeoh at the rule's points, the
+    corner-averaged volume (P2/P1) and pressure on the curved 6-node faces."""
+    if family.order == 1:
+        terms = [TERMS["yeoh"](family, ref),
+                 TERMS["volumetric-nodal" if ref.nodal else "volumetric-element"](family, ref)]
+        if len(ref.faces):
+            terms.append(TERMS["pressure"](family, ref, model))
+    else:
+        if not ref.nodal or ref.domains is not None:
+            raise ValueError(f"element family {family.name}: only the corner-averaged "
+                             "volumetric scheme (volumetric = \"nodal\") and element "
+                             "deviatoric strain (deviatoric = \"element\" or \"auto\") apply")
+        qp = QuadraturePoints.from_model(model)
+        terms = [TERMS["yeoh-qp"](family, qp, ref.c10, ref.c20, ref.c30),
+                 TERMS["volumetric-corner"](family, qp, ref.bulk)]
+        faces6 = model.mesh.pressure_faces6
+        if faces6 is not None and len(faces6):
+            terms.append(TERMS["pressure-curved"](family, faces6, model.mesh.pressure_face6_cavity))
     terms.append(TERMS["gravity"](family, model.node_mass_np, ref.gravity))
     if model.load_node_count:
         terms.append(TERMS["point-load"](family, model.load_nodes.numpy(),

@@ -1,0 +1,103 @@
+"""Volumetric energy averaged at the corner nodes of quadratic elements (P2/P1).
+
+The P2 analogue of the nodal scheme: one volume ratio per corner node a,
+J_a = v_a / V_a with v_a = sum_{e ni a} sum_q w_q L_a(xi_q) J(F_q) and V_a the same at
+J = 1 (L_a the corner's barycentric coordinate, a linear hat), and
+E = sum_a V_a U(J_a), U = K/2 (J - 1)^2. This is the mixed P2/P1 (Taylor-Hood)
+displacement-pressure element with the continuous linear pressure eliminated through its
+lumped mass: the volume constraint is imposed once per corner, not at every point, so it
+does not lock at nu -> 1/2 (docs/method.md, "Quadratic tetrahedra", with the inf-sup test).
+
+Gradient: sum_q w_q p_q cof(F_q) dN_b/dX, p_q = sum_a L_a(xi_q) U'(J_a). Hessian:
+sum_e sum_q w_q p_q d2J/dF dF (element blocks) + B^T diag(K / V_a) B with
+B[a, b] = dv_a/dx_b, kept as the low-rank part (``HessianBlocks.low_rank``), as the P1
+nodal term does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from warpfinger.fem.terms.base import EnergyTerm, HessianBlocks
+from warpfinger.fem.terms.quadrature import (QuadraturePoints, cofactor,
+                                             det_second_derivative)
+
+
+class VolumetricCorner(EnergyTerm):
+    """U(v_a / V_a) per corner node of ``qp.cells`` (corners its first four columns).
+
+    Args:
+        family: The element family (P2).
+        qp: Its :class:`QuadraturePoints`.
+        bulk: K [Pa].
+    """
+
+    name = "volumetric-corner"
+
+    def __init__(self, family, qp: QuadraturePoints, bulk: float):
+        self.family, self.qp, self.bulk = family, qp, float(bulk)
+        corners = qp.cells[:, :4]
+        self.corner_count = int(corners.max(initial=-1)) + 1
+        self._share = qp.weights[:, :, None] * qp.corner_weights[None]      # (E, q, 4)
+        self.rest_volume = np.bincount(corners.ravel(), weights=self._share.sum(axis=1).ravel(),
+                                       minlength=self.corner_count)
+        """V_a [m^3], (corner_count,)."""
+        self.node_stiffness = self.bulk / self.rest_volume
+        """d2E / dv_a^2 = K / V_a [Pa/m^3], (corner_count,)."""
+        E, k = qp.cells.shape
+        rows = np.broadcast_to(corners[:, :, None, None], (E, 4, k, 3)).ravel()
+        cols = np.broadcast_to(3 * qp.cells[:, None, :, None] + np.arange(3), (E, 4, k, 3)).ravel()
+        n3 = 3 * (int(qp.cells.max(initial=-1)) + 1)
+        lin = rows.astype(np.int64) * n3 + cols
+        uniq, slot = np.unique(lin, return_inverse=True)
+        self._b_slot = slot.ravel()
+        self._b_indptr = np.searchsorted(uniq // n3, np.arange(self.corner_count + 1)).astype(np.int32)
+        self._b_indices = (uniq % n3).astype(np.int32)
+        self._n3 = n3
+
+    def _jacobians(self, x):
+        F = self.qp.deformation_gradients(x)
+        return F, np.linalg.det(F)
+
+    def corner_volumes(self, x, J=None):
+        """v_a [m^3], (corner_count,)."""
+        if J is None:
+            J = self._jacobians(x)[1]
+        per = np.einsum("eqa,eq->ea", self._share, J)
+        return np.bincount(self.qp.cells[:, :4].ravel(), weights=per.ravel(),
+                           minlength=self.corner_count)
+
+    def _point_pressure(self, J):
+        Ja = self.corner_volumes(None, J) / self.rest_volume
+        u = self.bulk * (Ja - 1.0)                                            # U'(J_a)
+        return np.einsum("qa,ea->eq", self.qp.corner_weights, u[self.qp.cells[:, :4]])
+
+    def energy(self, x, loads=None):
+        v = self.corner_volumes(x)
+        return float(np.sum(0.5 * self.bulk * (v - self.rest_volume) ** 2 / self.rest_volume))
+
+    def gradient(self, x, loads=None):
+        F, J = self._jacobians(x)
+        p = self._point_pressure(J)
+        per = self.qp.nodal_from_stress(p[..., None, None] * cofactor(F))
+        return self.qp.scatter(per, len(x))
+
+    def hessian_parts(self, x):
+        """(element blocks of sum_q w_q p_q d2J, B = dv/dx (corner_count, 3 n) CSR, K / V_a)."""
+        qp = self.qp
+        F, J = self._jacobians(x)
+        p = self._point_pressure(J)
+        C = (qp.weights * p)[..., None, None, None, None] * det_second_derivative(F)
+        blocks = HessianBlocks(conn=qp.cells, blocks=qp.element_hessian(C))
+        gJ = np.einsum("eqkj,eqbj->eqbk", cofactor(F), qp.gradients, optimize=True)
+        vals = np.einsum("eqa,eqbk->eabk", self._share, gJ, optimize=True)
+        data = np.bincount(self._b_slot, weights=vals.ravel(), minlength=len(self._b_indices))
+        B = sp.csr_matrix((data, self._b_indices, self._b_indptr),
+                          shape=(self.corner_count, self._n3))
+        return blocks, B, self.node_stiffness
+
+    def hessian(self, x, loads=None):
+        blocks, B, w = self.hessian_parts(x)
+        blocks.low_rank = (B, w)
+        return blocks
