@@ -4,10 +4,13 @@ With faces wound out of the solid (into the cavity), the cavity volume is
 V = -(1/3) sum_f int_f x . n dA, and on a 6-node face x(u, v) = sum_a N_a x_a is quadratic,
 so x . (x_u x x_v) is a polynomial of degree 4, integrated exactly by Dunavant's 6-point
 rule (``elements.p2.TRIANGLE_RULE_DEGREE_4``): E = (p/3) sum_f sum_q w_q x . (x_u x x_v).
-The gradient on node a of a face is
-(p/3) sum_q w_q [N_a (x_u x x_v) + N_a,u (x_v x x) + N_a,v (x x x_u)], whose sum over a
-closed cavity is the follower load p n dA integrated with the quadratic shape functions;
-the Hessian is its exact derivative (symmetric once summed over a closed cavity).
+Over a closed cavity dV/dx_a = -int N_a n dA, so the gradient is assembled face by face as
+the follower load p int_f N_a (x_u x x_v) du dv (degree 4, exact), as the P1 term does:
+each face's resultant is then p times its curved area vector, and an open patch (an
+imported mesh's pressure box) gets the follower load, which has no potential. The Hessian
+is that load's exact Jacobian, per face
+p int N_a (N_b,v [x_u]_x - N_b,u [x_v]_x) du dv (not symmetric face by face, symmetric
+once summed over a closed cavity).
 """
 
 from __future__ import annotations
@@ -73,13 +76,10 @@ class FollowerPressureCurved(EnergyTerm):
         return float(np.dot(self.face_pressure(loads), per)) / 3.0
 
     def face_gradients(self, x, loads) -> np.ndarray:
-        """dE/dx per face node, (F, 6, 3)."""
-        X, Xu, Xv = curved_face_integrals(x, self.faces)
-        p = self.face_pressure(loads) / 3.0
-        g = (np.einsum("q,qa,fqi->fai", _W, _N, np.cross(Xu, Xv))
-             + np.einsum("q,qa,fqi->fai", _W, _NU, np.cross(Xv, X))
-             + np.einsum("q,qa,fqi->fai", _W, _NV, np.cross(X, Xu)))
-        return p[:, None, None] * g
+        """dE/dx per face node, p int N_a (x_u x x_v), (F, 6, 3)."""
+        _, Xu, Xv = curved_face_integrals(x, self.faces)
+        g = np.einsum("q,qa,fqi->fai", _W, _N, np.cross(Xu, Xv))
+        return self.face_pressure(loads)[:, None, None] * g
 
     def gradient(self, x, loads):
         out = np.zeros_like(x, dtype=np.float64)
@@ -94,21 +94,12 @@ class FollowerPressureCurved(EnergyTerm):
     def hessian(self, x, loads):
         if not len(self.faces):
             return None
-        X, Xu, Xv = curved_face_integrals(x, self.faces)
-        sX, sU, sV = _skew(X), _skew(Xu), _skew(Xv)                   # (F, q, 3, 3)
-        W = _W[None, :, None, None, None, None]
-
-        def outer(A, B):                                              # A_a B_b, (q, 6, 6)
-            return A[:, :, None] * B[:, None, :]
-
-        # d/dx_b of the node-a gradient (module docstring), per point: (F, q, a, b, 3, 3).
-        H = (outer(_N, _NV)[None, :, :, :, None, None] * sU[:, :, None, None]
-             - outer(_N, _NU)[None, :, :, :, None, None] * sV[:, :, None, None]
-             + outer(_NU, _N)[None, :, :, :, None, None] * sV[:, :, None, None]
-             - outer(_NU, _NV)[None, :, :, :, None, None] * sX[:, :, None, None]
-             + outer(_NV, _NU)[None, :, :, :, None, None] * sX[:, :, None, None]
-             - outer(_NV, _N)[None, :, :, :, None, None] * sU[:, :, None, None])
-        p = self.face_pressure(loads) / 3.0
-        K = p[:, None, None, None, None] * (W * H).sum(axis=1)         # (F, a, b, 3, 3)
-        blocks = np.ascontiguousarray(K.transpose(0, 1, 3, 2, 4).reshape(len(p), 18, 18))
+        _, Xu, Xv = curved_face_integrals(x, self.faces)
+        sU, sV = _skew(Xu), _skew(Xv)                                 # (F, q, 3, 3)
+        a_v = np.einsum("q,qa,qb->qab", _W, _N, _NV)
+        a_u = np.einsum("q,qa,qb->qab", _W, _N, _NU)
+        K = (np.einsum("qab,fqij->fabij", a_v, sU, optimize=True)
+             - np.einsum("qab,fqij->fabij", a_u, sV, optimize=True))
+        K *= self.face_pressure(loads)[:, None, None, None, None]
+        blocks = np.ascontiguousarray(K.transpose(0, 1, 3, 2, 4).reshape(len(self.faces), 18, 18))
         return HessianBlocks(conn=self.faces, blocks=blocks)

@@ -1,0 +1,233 @@
+"""Quadratic against linear tetrahedra under refinement, written to VALIDATION.md.
+
+``cantilever``: the cantilever scene's quasi-static deflection under its own weight (tip =
+the material point at the end face's centre), P2 with 2, 3, 4 elements through the height
+and P1 with 4, 6, 8, at Poisson ratios 0.3, 0.49, 0.499; the reference is each family's
+Richardson extrapolation d(h) = d0 + C h^p through its three meshes (p solved from them),
+with Euler-Bernoulli + Timoshenko shear beside it. Section "Quadratic tetrahedra: cantilever".
+
+``finger``: the finger's quasi-static tip under pressure (Newton, ``SolverStatic``) on
+several (order, grid, layers) meshes; the error of a mesh at p is |u(p) - u_ref(p)| /
+|u_ref(p)| with u(p) = tip(p) - tip(0) the motion the pressure makes (the gravity settle
+taken out) and the reference the first mesh given (default P2, 3 mm, 2 elements through
+the walls). Contact off up to 4 kPa, on at 10 kPa. Section "Quadratic tetrahedra: finger".
+
+    python tools/validate_p2.py cantilever
+    python tools/validate_p2.py finger --meshes 2:3:2 2:6:1 1:6:1 1:3:2 1:2:2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from warpfinger.fem.contact import ContactPenalty
+from warpfinger.fem.model import build_model
+from warpfinger.fem.solvers.static import SolverStatic
+from warpfinger.geometry.mesher import build_mesh
+from warpfinger.scene import load_scene
+from warpfinger.sensing.probes import make_probes
+from validation_md import write_section
+
+TOL = 1e-7
+"""Newton tolerance (largest out-of-balance force over the reference force): far below
+the differences measured here."""
+
+
+def _machine() -> str:
+    return f"{platform.processor() or platform.machine()}, {platform.system()}"
+
+
+def cantilever(order: int, layers: int, nu: float) -> dict:
+    """Static deflection at the end face's centre under gravity [mm]."""
+    h = 5.0 / layers
+    scene = load_scene("cantilever", [f"mesh.max_size_mm={h}", f"mesh.min_layers={layers}",
+                                      f"mesh.order={order}",
+                                      f"material.poisson_ratio={nu}",
+                                      'solver.deviatoric="element"'])
+    mesh = build_mesh(scene)
+    model = build_model(scene, mesh)
+    solver = SolverStatic(model, scene.solver)
+    state, control = model.state(), model.control()
+    start = time.perf_counter()
+    solver.solve(state, control, tol=TOL)
+    g = scene.geometry
+    point = np.array([[g.length, 0.5 * g.width, 0.5 * g.height]])
+    elems, w = mesh.locator().locate(point)
+    u = mesh.locator().interpolate(state.positions() - model.rest_positions_np, elems, w)[0]
+    m = scene.material
+    L, W, H = g.length - scene.clamp.length, g.width, g.height
+    q = m.density * abs(scene.gravity.acceleration[2]) * W * H
+    E = 2.0 * m.mu * (1.0 + m.poisson_ratio)
+    eb = q * L**4 / (8.0 * E * W * H**3 / 12.0)        # Euler-Bernoulli q L^4 / (8 E I)
+    timo = eb + q * L**2 / (2.0 * (5.0 / 6.0) * m.mu * W * H)   # + q L^2 / (2 kappa G A)
+    return {"order": order, "layers": layers, "nu": nu, "nodes": model.node_count,
+            "tets": model.tet_count, "delta_mm": -u[2] * 1e3, "timoshenko_mm": timo * 1e3,
+            "wall_s": time.perf_counter() - start}
+
+
+def richardson(h, d) -> tuple[float, float]:
+    """(d0, p) of d = d0 + C h^p through three (h, d), h decreasing (bisection on p)."""
+    h, d = np.asarray(h, float), np.asarray(d, float)
+    target = (d[0] - d[1]) / (d[1] - d[2])
+
+    def ratio(p):
+        return (h[0] ** p - h[1] ** p) / (h[1] ** p - h[2] ** p)
+
+    lo, hi = 0.05, 12.0
+    if not (ratio(lo) - target) * (ratio(hi) - target) < 0:
+        return float("nan"), float("nan")
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if (ratio(lo) - target) * (ratio(mid) - target) <= 0:
+            hi = mid
+        else:
+            lo = mid
+    p = 0.5 * (lo + hi)
+    C = (d[1] - d[2]) / (h[1] ** p - h[2] ** p)
+    return float(d[2] - C * h[2] ** p), float(p)
+
+
+def run_cantilever(args) -> int:
+    rows = []
+    for nu in args.nu:
+        for order, layer_set in ((2, (2, 3, 4)), (1, (4, 6, 8))):
+            for n in layer_set:
+                r = cantilever(order, n, nu)
+                rows.append(r)
+                print(f"  P{order} nu {nu} layers {n}: {r['delta_mm']:.5f} mm "
+                      f"({r['wall_s']:.0f} s)", file=sys.stderr)
+    lines = [f"Command: `python tools/validate_p2.py cantilever` ({_machine()}). The "
+             "cantilever scene (118 x 10 x 5 mm, clamp 12 mm, gravity 0.005 m/s^2), grid "
+             "5/n mm for n elements through the height, Newton to 1e-7; deflection at the "
+             "end face's centre. Reference of each family: its Richardson extrapolation "
+             "d0 through its three meshes (observed order p). Theory: Euler-Bernoulli + "
+             "Timoshenko shear.", "",
+             "| nu | element | n = elements through the height: deflection [mm] | d0 [mm] "
+             "| p | finest / d0 | coarsest / P2's d0 | theory [mm] |", "|---|---|---|---|---|---|---|---|"]
+    summary = {}
+    for nu in args.nu:
+        d0_p2 = None
+        for order in (2, 1):
+            sel = [r for r in rows if r["nu"] == nu and r["order"] == order]
+            hs = [1.0 / r["layers"] for r in sel]
+            d0, p = richardson(hs, [r["delta_mm"] for r in sel])
+            if order == 2:
+                d0_p2 = d0
+            summary[(nu, order)] = (d0, p, sel)
+            cells = ", ".join(f"{r['layers']}: {r['delta_mm']:.4f}" for r in sel)
+            lines.append(f"| {nu} | P{order} | {cells} | {d0:.4f} | {p:.2f} | "
+                         f"{sel[-1]['delta_mm'] / d0:.4f} | {sel[0]['delta_mm'] / d0_p2:.4f} | "
+                         f"{sel[0]['timoshenko_mm']:.4f} |")
+    lines.append("")
+    for nu in args.nu:
+        (d2, _, s2), (d1, _, _) = summary[(nu, 2)], summary[(nu, 1)]
+        lines.append(f"- nu = {nu}: P1's extrapolation / P2's = {d1 / d2:.4f}; P2 with 2 "
+                     f"elements through the height / P2's extrapolation = "
+                     f"{s2[0]['delta_mm'] / d2:.4f} ({s2[0]['nodes']:,} nodes).")
+    lines.append("")
+    lines.append("Meshes: " + "; ".join(
+        f"P{r['order']} n={r['layers']}: {r['nodes']:,} nodes, {r['wall_s']:.0f} s"
+        for r in rows if r["nu"] == args.nu[0]) + ".")
+    write_section("Quadratic tetrahedra: cantilever", "\n".join(lines) + "\n")
+    return 0
+
+
+def finger(order: int, h_mm: float, layers: int, pressures, contact: bool, log) -> dict:
+    """Tip motion u(p) = tip(p) - tip(0) [mm] of the finger, quasi-static."""
+    scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
+                                   f"mesh.order={order}", f"contact.enabled={str(contact).lower()}"])
+    mesh = build_mesh(scene)
+    model = build_model(scene, mesh)
+    solver = SolverStatic(model, scene.solver,
+                          contact=ContactPenalty.from_config(model, scene.contact))
+    probes = make_probes(scene, mesh)
+    state = model.state()
+    previous, tip0, out = None, None, {}
+    start = time.perf_counter()
+    for p in [0.0, *pressures]:
+        control = model.control()
+        control.set_pressure(p * 1e3)
+        res = solver.solve(state, control, tol=TOL, previous=previous)
+        previous = control
+        tip = probes.read(state.positions())[0]
+        tip0 = tip if tip0 is None else tip0
+        out[p] = ((tip - tip0) * 1e3).tolist()
+        log(f"  P{order} {h_mm} mm x{layers} contact {contact}: {p:5.1f} kPa  u = "
+            f"{np.round(out[p], 3)} mm  ({res.iterations} its, "
+            f"{time.perf_counter() - start:.0f} s)")
+    return {"order": order, "h_mm": h_mm, "layers": layers, "contact": contact,
+            "nodes": model.node_count, "tets": model.tet_count, "u_mm": out,
+            "wall_s": time.perf_counter() - start}
+
+
+def run_finger(args) -> int:
+    cache = Path(args.cache)
+    done = json.loads(cache.read_text()) if cache.exists() else {}
+
+    def log(text):
+        print(text, file=sys.stderr, flush=True)
+
+    for spec in args.meshes:
+        order, h, layers = spec.split(":")
+        for contact, pressures in ((False, args.off_kpa), (True, args.on_kpa)):
+            key = f"{spec}:{int(contact)}"
+            if key in done:
+                continue
+            done[key] = finger(int(order), float(h), int(layers), pressures, contact, log)
+            cache.write_text(json.dumps(done))   # finished meshes survive an interrupt
+    ref_spec = args.meshes[0]
+    lines = [f"Command: `python tools/validate_p2.py finger --meshes {' '.join(args.meshes)}` "
+             f"({_machine()}). Quasi-static (Newton, tolerance 1e-7), the default finger "
+             "geometry; u(p) = tip(p) - tip(0), the motion pressure makes after the gravity "
+             "settle. Error = |u - u_ref| / |u_ref| against the reference "
+             f"P{ref_spec.split(':')[0]} at {ref_spec.split(':')[1]} mm with "
+             f"{ref_spec.split(':')[2]} elements through the walls (first row). Contact off "
+             f"at {', '.join(f'{p:g}' for p in args.off_kpa)} kPa, on at "
+             f"{', '.join(f'{p:g}' for p in args.on_kpa)} kPa.", ""]
+    cols = [(False, p) for p in args.off_kpa] + [(True, p) for p in args.on_kpa]
+    lines.append("| element | grid [mm] | layers | nodes | " + " | ".join(
+        f"{p:g} kPa{' contact' if c else ''}: |u| [mm] (error)" for c, p in cols)
+        + " | wall [s] |")
+    lines.append("|---|---|---|---|" + "---|" * len(cols) + "---|")
+    for spec in args.meshes:
+        order, h, layers = spec.split(":")
+        cells, wall = [], 0.0
+        for c, p in cols:
+            r, ref = done[f"{spec}:{int(c)}"], done[f"{ref_spec}:{int(c)}"]
+            u, ur = np.array(r["u_mm"][str(p)] if str(p) in r["u_mm"] else r["u_mm"][p]), \
+                np.array(ref["u_mm"][str(p)] if str(p) in ref["u_mm"] else ref["u_mm"][p])
+            err = np.linalg.norm(u - ur) / np.linalg.norm(ur)
+            cells.append(f"{np.linalg.norm(u):.3f} ({100 * err:.2f} %)")
+        for c in (False, True):
+            wall += done[f"{spec}:{int(c)}"]["wall_s"]
+        lines.append(f"| P{order} | {h} | {layers} | {done[f'{spec}:0']['nodes']:,} | "
+                     + " | ".join(cells) + f" | {wall:.0f} |")
+    write_section("Quadratic tetrahedra: finger", "\n".join(lines) + "\n")
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    c = sub.add_parser("cantilever")
+    c.add_argument("--nu", type=float, nargs="+", default=[0.3, 0.49, 0.499])
+    f = sub.add_parser("finger")
+    f.add_argument("--meshes", nargs="+", default=["2:3:2", "2:6:1", "1:6:1", "1:3:2"],
+                   help="order:grid_mm:layers, the reference first")
+    f.add_argument("--off-kpa", type=float, nargs="+", default=[2.0, 4.0])
+    f.add_argument("--on-kpa", type=float, nargs="+", default=[2.0, 4.0, 6.0, 8.0, 9.0, 10.0])
+    f.add_argument("--cache", default="validate_p2_finger.json",
+                   help="finished meshes are kept here and not rerun")
+    args = ap.parse_args(argv)
+    return run_cantilever(args) if args.what == "cantilever" else run_finger(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
