@@ -78,7 +78,8 @@ def test_a_newer_format_is_refused_by_name(finger_run, tmp_path):
     arrays = dict(load_case(finger_run / "p04kPa.npz").arrays,
                   format_version=np.int64(FORMAT_VERSION + 1))
     np.savez(tmp_path / "p04kPa.npz", **arrays)
-    with pytest.raises(RunError, match=r"p04kPa.npz.?: run format version 2, not one"):
+    newer = FORMAT_VERSION + 1
+    with pytest.raises(RunError, match=rf"p04kPa.npz.?: run format version {newer}, not one"):
         load_case(tmp_path / "p04kPa.npz")
 
 

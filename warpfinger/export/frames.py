@@ -49,7 +49,8 @@ class CaseInfo:
         cavity_count: Number of pressurised cavities.
         scene_toml: The resolved scene, saved with the outputs.
         rest_points: Rest positions of all mesh nodes [m], (N, 3); volume output only.
-        tets: Tetrahedra, (T, 4) int32, positively oriented; volume output only.
+        tets: Tetrahedra, (T, 4) int32, or quadratic ones (T, 10) (corners, then edge
+            midpoints, VTK order), positively oriented; volume output only.
         material: (C10, C20, C30, K) [Pa] of the Yeoh material; volume output only.
         displacement_scale: Displacement [m] at the top of the colour map; ``None``: half
             the rest body's largest extent (:func:`case_info` gives the case's peak).

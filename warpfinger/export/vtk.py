@@ -5,12 +5,17 @@ Each ``.vtu`` holds the tetrahedral mesh at its rest positions [m] with
 * point data ``displacement_m`` (N, 3): x - X from the rest shape [m] (ParaView: Warp By
   Vector with scale 1 shows the deformed body), and ``displacement_settled_m`` (N, 3),
   measured from the settled state (the first frame) [m];
-* cell data, per tetrahedron (constant-strain elements): ``von_mises_pa`` [Pa] of the
-  compressible Yeoh Cauchy stress, ``principal_stretch`` (T, 3), lambda_1 >= lambda_2 >=
-  lambda_3 [-], ``max_principal_stretch`` [-] and ``J`` = det F [-].
+* cell data, per tetrahedron: ``von_mises_pa`` [Pa] of the compressible Yeoh Cauchy
+  stress, ``principal_stretch`` (T, 3), lambda_1 >= lambda_2 >= lambda_3 [-],
+  ``max_principal_stretch`` [-] and ``J`` = det F [-].
 
-F = D_s D_m^-1 from the current and rest edge matrices; the material constants are the
-case's own (its saved scene). Each ``.vtu`` is written atomically, and the ``.pvd`` is
+Linear tets (VTK_TETRA, 10) are constant-strain: F = D_s D_m^-1 from the current and rest
+edge matrices. Quadratic ones (a case with 10-column ``tets``) are written as
+VTK_QUADRATIC_TETRA (24), whose node order is ours (corners, then the midpoints of edges
+01, 12, 02, 03, 13, 23), so ParaView draws them curved; their F varies linearly inside,
+and the cell data are those of F at the centroid, the element's volume mean of F
+(``warpfinger.sensing.deformation``). The material constants are the case's own (its
+saved scene). Each ``.vtu`` is written atomically, and the ``.pvd`` is
 rewritten atomically after every frame, so an interrupted export leaves a valid series up
 to its last frame. Memory holds one frame.
 """
@@ -24,6 +29,10 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from warpfinger.export.frames import CaseInfo, ExporterBase, ExportError, Frame, StrideFilter
+
+
+VTK_CELL = {4: ("tetra", 10), 10: ("tetra10", 24)}
+"""(meshio cell type, VTK cell type) by nodes per element."""
 
 
 def rest_shape_inverse(rest_points: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -84,7 +93,16 @@ class ExporterVTK(ExporterBase):
                               "which the case file lacks")
         self._info = info
         self._stride.reset()
-        self._dm_inv = rest_shape_inverse(info.rest_points, info.tets)
+        tets = np.asarray(info.tets)
+        if tets.ndim != 2 or tets.shape[1] not in VTK_CELL:
+            raise ExportError(f"case {info.name}: tets of shape {tets.shape}: --vtk writes "
+                              "4-node or 10-node tetrahedra")
+        if tets.shape[1] == 4:
+            self._dm_inv = rest_shape_inverse(info.rest_points, tets)
+        else:
+            from warpfinger.sensing.deformation import CENTROID, ElementGradients
+
+            self._centroid_F = ElementGradients(info.rest_points, tets, CENTROID)
         self._rest = np.asarray(info.rest_points, dtype=np.float64)
         self._settled = None
         self._entries: list[tuple[float, str]] = []
@@ -118,9 +136,14 @@ class ExporterVTK(ExporterBase):
                               f"mesh {self._rest.shape}")
         if self._settled is None:
             self._settled = x
-        cells = element_fields(deformation_gradients(x, info.tets, self._dm_inv), info.material)
+        tets = np.asarray(info.tets)
+        if tets.shape[1] == 4:
+            F = deformation_gradients(x, info.tets, self._dm_inv)
+        else:
+            F = self._centroid_F.at(x)[:, 0]
+        cells = element_fields(F, info.material)
         mesh = meshio.Mesh(
-            self._rest, [("tetra", np.asarray(info.tets))],
+            self._rest, [(VTK_CELL[tets.shape[1]][0], tets)],
             point_data={"displacement_m": x - self._rest,
                         "displacement_settled_m": x - self._settled},
             cell_data={k: [v] for k, v in cells.items()})

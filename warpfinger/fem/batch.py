@@ -13,6 +13,7 @@ What is shared: the time step (the caller picks it, e.g. the smallest stable ste
 instances: ``stable_dt`` of the batch is that minimum) and the material, gravity and solver
 settings of the scene. Bodies overlap in space (no offset, so that positions round exactly
 as in a single run): wall contact, which would see the other instances, is not supported.
+Linear (4-node) meshes only: :func:`batch_meshes` refuses quadratic ones.
 """
 
 from __future__ import annotations
@@ -67,6 +68,15 @@ def batch_meshes(meshes: list[TetMesh]) -> tuple[TetMesh, BatchLayout]:
     """Concatenate ``meshes`` into one mesh of disjoint bodies, and say where each went."""
     if not meshes:
         raise WarpfingerError("a batch needs at least one mesh")
+    orders = sorted({m.order for m in meshes})
+    if orders != [1]:
+        # Concatenation puts instance 2's corner nodes after instance 1's edge nodes;
+        # a quadratic model numbers every corner node before every edge node
+        # (geometry.mesh.elevate, fem.model.build_model), and the 6-node cavity faces
+        # would need carrying too.
+        raise WarpfingerError(f"a batch of element order {orders}: batching takes linear "
+                              "(4-node) meshes only; run quadratic (mesh.order = 2) fingers "
+                              "one by one")
     node_start = np.cumsum([0] + [m.node_count for m in meshes])
     tet_start = np.cumsum([0] + [m.tet_count for m in meshes])
     cavity_start = np.cumsum([0] + [int(m.cavity_count) for m in meshes])

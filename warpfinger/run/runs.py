@@ -21,9 +21,14 @@ import numpy as np
 from warpfinger.errors import WarpfingerError
 from warpfinger.run.atomic import atomic_write
 
-FORMAT_VERSION = 1
-"""Version of the run format this module writes; files without one are version 0 (the
-same arrays, written before the format was versioned) and are read the same way."""
+FORMAT_VERSION = 2
+"""Version of the run format this module writes. Version 2 records ``element_order`` (1 or
+2) with ``tets`` of 4 or 10 columns; version 1 files (4-node tets only, no
+``element_order``) and version 0 ones (the same arrays, written before the format was
+versioned) are read the same way, as element order 1 (:func:`element_order`)."""
+
+TETS_COLUMNS = {1: 4, 2: 10}
+"""Nodes per element (columns of ``tets``) of each element order."""
 
 REQUIRED = ("case", "kind", "time_s", "pressure_pa", "tip_m", "settled_tip_m",
             "paper_points_m", "bottom_line_s_m", "bottom_line_m", "settled_bottom_line_m",
@@ -63,6 +68,11 @@ class Case:
         return self.arrays["time_s"]
 
     @property
+    def element_order(self) -> int:
+        """1 (4-node tets) or 2 (10-node tets), :func:`element_order`."""
+        return element_order(self.arrays, self.path)
+
+    @property
     def tip_displacement(self) -> np.ndarray:
         """Tip displacement from the settled state [m], shape (F, 3)."""
         return self.arrays["tip_m"] - self.arrays["settled_tip_m"]
@@ -85,6 +95,7 @@ def write_case(out_dir, arrays: dict, partial: bool = False) -> Path:
                 np.isfinite(value)) and key != "level_pa":
             raise WarpfingerError(f"refusing to write {path}: {key} holds non-finite values")
     arrays = dict(arrays, format_version=np.int64(FORMAT_VERSION))
+    arrays["element_order"] = np.int64(element_order(arrays, path))
     with atomic_write(path) as tmp:
         with open(tmp, "wb") as f:
             np.savez(f, **arrays)
@@ -156,7 +167,33 @@ def load_case(path) -> Case:
                            f"time_s has {frames}")
     if arrays["bottom_line_m"].shape[1] != arrays["bottom_line_s_m"].shape[0]:
         raise RunError(f"'{path}': bottom_line_m and bottom_line_s_m disagree in length")
+    element_order(arrays, path)   # tets and element_order agree
     return Case(name=arrays["case"], path=path, arrays=arrays)
+
+
+def element_order(arrays: dict, path="case") -> int:
+    """The element order of a case's arrays: ``element_order`` where the file has it
+    (version 2), else 1 for 4-column ``tets`` (or none: versions 0 and 1 wrote only
+    linear tets) and 2 for 10-column ones.
+
+    Raises:
+        RunError: ``element_order`` is not 1 or 2, or disagrees with the columns of ``tets``.
+    """
+    tets = arrays.get("tets")
+    columns = None if tets is None else (int(tets.shape[1]) if np.ndim(tets) == 2 else -1)
+    if "element_order" in arrays:
+        value = np.asarray(arrays["element_order"])
+        order = int(value) if value.shape == () and value.dtype.kind in "iu" else -1
+        if order not in TETS_COLUMNS:
+            raise RunError(f"'{path}': element_order {arrays['element_order']!r}, not 1 or 2")
+    else:
+        order = {None: 1, 4: 1, 10: 2}.get(columns, -1)
+        if order < 0:
+            raise RunError(f"'{path}': tets of shape {np.shape(tets)}: not (T, 4) or (T, 10)")
+    if columns is not None and columns != TETS_COLUMNS[order]:
+        raise RunError(f"'{path}': element_order {order} but tets of shape {np.shape(tets)} "
+                       f"(order {order} has {TETS_COLUMNS[order]} nodes per element)")
+    return order
 
 
 def case_files(run_dir, partial: bool = False) -> list[Path]:
@@ -193,6 +230,11 @@ def load_run(run_dir) -> list[Case]:
                            f"{first.path.name} "
                            f"({_scene_difference(scenes[case.path], scenes[first.path])}): "
                            "a run directory holds one scene's cases; move it out")
+        if case.element_order != first.element_order:
+            raise RunError(f"{case.path} was simulated with element order "
+                           f"{case.element_order}, {first.path.name} with "
+                           f"{first.element_order}: a run directory holds one mesh's "
+                           "cases; move it out")
         if not _same_mesh(case.arrays, first.arrays):
             raise RunError(f"{case.path} was simulated on another mesh than "
                            f"{first.path.name}: a run directory holds one mesh's cases; "
@@ -248,11 +290,13 @@ class Finished:
         that listed it (if any)."""
         a = _open_case(self.path, ("kind", "time_s", "tip_m", "settled_tip_m", "level_pa",
                                    "seed", "peak_stretch"))
-        disp = (a["tip_m"] - a["settled_tip_m"]) * 1e3
+        disp = a["tip_m"] - a["settled_tip_m"]
+        # The arithmetic of simulate.case_summary, so that a reused entry is the run's own
+        # to the bit.
         entry = {**(old or {}), "kind": a.get("kind", (old or {}).get("kind")),
                  "frames": int(len(a["time_s"])), "complete": True,
-                 "final_tip_displacement_mm": disp[-1].tolist(),
-                 "peak_tip_displacement_mm": float(np.linalg.norm(disp, axis=1).max())}
+                 "final_tip_displacement_mm": (disp[-1] * 1e3).tolist(),
+                 "peak_tip_displacement_mm": float(np.linalg.norm(disp, axis=1).max() * 1e3)}
         if "peak_stretch" in a:
             entry["peak_stretch"] = float(a["peak_stretch"].max())
         if "level_pa" in a and math.isfinite(float(a["level_pa"])):
@@ -268,10 +312,11 @@ def finished_cases(run_dir, scene_toml: str, mesh, frame_counts: dict | None = N
 
     The rule: a case file is reused when it is complete, was simulated from the same
     resolved scene (``scene_toml``, compared key by key, apart from the
-    :data:`CASE_CHOICE_KEYS` that only pick the cases) on the same mesh (the same rest
-    node positions and tets) and, for a name in ``frame_counts``, has that many frames
-    (a shorter ``--duration-s`` is another case). Every other case file of the same scene
-    and mesh (unfinished, or of another length) is simply simulated again.
+    :data:`CASE_CHOICE_KEYS` that only pick the cases) on the same mesh (the same element
+    order, rest node positions and tets) and, for a name in ``frame_counts``, has that
+    many frames (a shorter ``--duration-s`` is another case). Every other case file of
+    the same scene and mesh (unfinished, or of another length) is simply simulated again;
+    one of another element order is of another mesh.
 
     Raises:
         RunError: a case file of the folder is unreadable, or was made from another scene
@@ -282,10 +327,16 @@ def finished_cases(run_dir, scene_toml: str, mesh, frame_counts: dict | None = N
     found = {}
     for path in case_files(run_dir, partial=True):
         head = _open_case(path, ("case", "scene_toml", "complete", "time_s", "rest_points_m",
-                                 "tets"))
+                                 "tets", "element_order"))
         if "scene_toml" not in head or "case" not in head:
             raise RunError(f"'{path}' is not a warpfinger case file: give another --out, or "
                            "remove it")
+        order = element_order(head, path)
+        if order != mesh.order:
+            raise RunError(f"{path} was simulated with element order {order} "
+                           f"({TETS_COLUMNS[order]}-node tets), this run uses order "
+                           f"{mesh.order} ([mesh] order): give another --out, or remove the "
+                           "old run folder")
         there = _scene_keys(path, head["scene_toml"])
         if there != here:
             raise RunError(f"{path} was simulated from another scene "

@@ -82,7 +82,12 @@ class CaseRunner:
         self.node_mass = self.model.node_mass.numpy().astype(np.float64)
         self.gravity = np.asarray(scene.gravity.acceleration, dtype=np.float64)
         self.surface_ids, self.surface_faces = _surface_subset(mesh)
-        self._dm_inv = self.model.tet_dm_inv.numpy().astype(np.float64)
+        if mesh.order == 1:
+            self._dm_inv = self.model.tet_dm_inv.numpy().astype(np.float64)
+        else:   # F at the corners of each quadratic element (sensing.deformation)
+            from warpfinger.sensing.deformation import CORNERS, ElementGradients
+
+            self._corner_F = ElementGradients(self.model.rest_positions_np, mesh.tets, CORNERS)
         self._settled, self._settle_result = None, None
 
     # --- loads --------------------------------------------------------------------------
@@ -238,9 +243,8 @@ class CaseRunner:
         cavity_count = mesh.cavity_count
         pressure = (np.repeat(load[:, None], cavity_count, axis=1) if spec.load == "pressure"
                     else np.zeros((len(load), cavity_count)))
-        vols = np.array([cavity_volumes(p, mesh.pressure_faces, mesh.pressure_face_cavity,
-                                        cavity_count) for p in pos64]).reshape(len(load),
-                                                                              cavity_count)
+        vols = np.array([self._cavity_volumes(p) for p in pos64]).reshape(len(load),
+                                                                          cavity_count)
         direction = (np.asarray(self.scene.tip_load.direction) / np.linalg.norm(
             self.scene.tip_load.direction) if spec.load == "tip_load" else np.zeros(3))
         surface_cavity = _surface_face_cavity(mesh)
@@ -265,14 +269,34 @@ class CaseRunner:
             "node_points_m": pos,
             "rest_points_m": mesh.points,
             "tets": mesh.tets,
+            "element_order": np.int64(mesh.order),
             "cavity_volume_m3": vols,
             "clamp_reaction_n": np.asarray(rec.reaction, dtype=np.float64).reshape(-1, 3),
             "peak_stretch": np.array([self._peak_stretch(p) for p in pos64]),
             "scene_toml": np.str_(self.scene.to_toml()),
         }
 
+    def _cavity_volumes(self, positions: np.ndarray) -> np.ndarray:
+        """Volume of each cavity [m^3] at node ``positions``: enclosed by its flat pressure
+        faces (linear tets), or exactly by its curved 6-node faces (quadratic tets, the
+        volume the pressure works on, ``fem.terms.pressure_curved``)."""
+        mesh = self.mesh
+        if mesh.order == 1 or mesh.pressure_faces6 is None or not mesh.cavity_count:
+            return cavity_volumes(positions, mesh.pressure_faces, mesh.pressure_face_cavity,
+                                  mesh.cavity_count)
+        from warpfinger.fem.terms.pressure_curved import enclosed_volume6
+
+        return -enclosed_volume6(positions, np.asarray(mesh.pressure_faces6),
+                                 np.asarray(mesh.pressure_face6_cavity), mesh.cavity_count)
+
     def _peak_stretch(self, positions: np.ndarray) -> float:
-        """Largest principal stretch over all elements, sqrt(max eig(F^T F))."""
+        """Largest principal stretch over all elements, sqrt(max eig(F^T F)); for quadratic
+        elements over their corners, where a straight-sided element's peak is
+        (``warpfinger.sensing.deformation``)."""
+        if self.mesh.order != 1:
+            from warpfinger.sensing.deformation import largest_stretch
+
+            return float(largest_stretch(self._corner_F.at(positions)).max())
         x = positions[self.mesh.tets]
         ds = (x[:, 1:] - x[:, :1]).transpose(0, 2, 1)
         F = ds @ self._dm_inv
@@ -280,6 +304,9 @@ class CaseRunner:
 
 
 def _surface_subset(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """(surface vertex ids (V,), surface faces in them (K, 3)): every node of a boundary
+    triangle, so on a quadratic mesh (whose ``surface_faces`` are the four flat
+    sub-triangles of each 6-node face) the edge nodes on the surface too."""
     ids, faces = np.unique(mesh.surface_faces, return_inverse=True)
     return ids.astype(np.int32), faces.reshape(-1, 3).astype(np.int32)
 
@@ -410,7 +437,7 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
                "solver": scene.solver.kind, "quasi_static": runner.quasi_static,
                "linear_solver": None if runner.static is None else runner.static.linear.name,
                "command": command, "node_count": mesh.node_count, "tet_count": mesh.tet_count,
-               "cases": earlier}
+               "element_order": mesh.order, "cases": earlier}
     for spec, result in _case_results(runner, cases, job_count, stream):
         summary["cases"][spec.name] = dict(case_summary(spec, result), command=command)
         if result["failure"] is None:

@@ -3,8 +3,10 @@
 All lie on the bottom centre line of the rest body (y at mid-width, z at the bottom
 face), in the finger frame (:mod:`warpfinger.geometry.frame`, docs/geometry.md): x from
 the clamped end (0) to the tip (L).
-Each point is located once in the rest mesh (element and barycentric weights), so it is
-read at any frame as a weighted sum of four node positions.
+Each point is located once in the rest mesh (element and interpolation weights, the
+element's shape functions at the point: barycentric for 4-node tets, the ten quadratic
+ones for 10-node tets; ``TetMesh.locator``), so it is read at any frame as the weighted
+sum of its element's node positions, x(X) = sum_a N_a(X) x_a.
 """
 
 from __future__ import annotations
@@ -28,6 +30,10 @@ class Probes:
         paper_points: Rest positions of points 1-6, x_j = k + (j - 1)(L - k)/5 [m], (6, 3).
         line_s: Rest x of the bottom-line samples [m], shape (M,).
         line: Rest positions of the bottom-line samples [m], shape (M, 3).
+        elems: Element of each located point (tip, paper points, line), (1 + 6 + M,).
+        weights: Shape functions N_a of that element at the point, (1 + 6 + M, k), k the
+            nodes per element (4 or 10).
+        tets: The mesh's elements, (T, k).
     """
 
     length: float
@@ -69,15 +75,28 @@ def make_probes(scene, mesh) -> Probes:
 def tip_face_weights(mesh) -> tuple[np.ndarray, np.ndarray]:
     """Nodes of the end face x = L and their area shares (sum 1), for a tip load.
 
-    Each boundary triangle on the end face gives a third of its area to each of its
-    nodes, so a uniform traction F / A on the face is the nodal load F * weight.
+    The consistent nodal load of a uniform traction t on the face, f_a = t int N_a dA,
+    divided by its total t A, so a force F spread uniformly over the face is the nodal
+    load F * weight. Linear tets: each boundary triangle on the end face gives a third
+    of its area to each of its nodes. Quadratic tets: each flat 6-node face gives its
+    corners 0 and its edge nodes a third of its area (int N_a dA over a triangle of
+    area A: 0 for a corner's L (2 L - 1), A / 3 for an edge's 4 L_i L_j).
     """
-    p, faces = mesh.points, mesh.surface_faces
+    p = mesh.points
     length = p[:, 0].max()
-    on_face = np.all(np.abs(p[faces, 0] - length) <= 1e-9 * length, axis=1)
-    tri = faces[on_face]
+    if mesh.order == 1:
+        tri = mesh.surface_faces
+    else:
+        from warpfinger.fem.elements.p2 import TetP2
+
+        tri = TetP2.boundary_triangles(np.asarray(mesh.tets))     # (F, 6)
+    tri = tri[np.all(np.abs(p[tri, 0] - length) <= 1e-9 * length, axis=1)]
     area = 0.5 * np.linalg.norm(np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]),
                                 axis=1)
-    share = np.bincount(tri.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(p))
+    if mesh.order == 1:
+        share = np.bincount(tri.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(p))
+    else:
+        share = np.bincount(tri[:, 3:].ravel(), weights=np.repeat(area / 3.0, 3),
+                            minlength=len(p))
     nodes = np.flatnonzero(share > 0)
     return nodes.astype(np.int32), share[nodes] / share[nodes].sum()
