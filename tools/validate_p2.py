@@ -44,13 +44,14 @@ def _machine() -> str:
     return f"{platform.processor() or platform.machine()}, {platform.system()}"
 
 
-def cantilever(order: int, layers: int, nu: float) -> dict:
+def cantilever(order: int, layers: int, nu: float, mass: str = "consistent") -> dict:
     """Static deflection at the end face's centre under gravity [mm]."""
     h = 5.0 / layers
     scene = load_scene("cantilever", [f"mesh.max_size_mm={h}", f"mesh.min_layers={layers}",
                                       f"mesh.order={order}",
                                       f"material.poisson_ratio={nu}",
-                                      'solver.deviatoric="element"'])
+                                      'solver.deviatoric="element"',
+                                      f'solver.pressure_mass="{mass}"', 'solver.kind="implicit"'])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
     solver = SolverStatic(model, scene.solver)
@@ -67,7 +68,7 @@ def cantilever(order: int, layers: int, nu: float) -> dict:
     E = 2.0 * m.mu * (1.0 + m.poisson_ratio)
     eb = q * L**4 / (8.0 * E * W * H**3 / 12.0)        # Euler-Bernoulli q L^4 / (8 E I)
     timo = eb + q * L**2 / (2.0 * (5.0 / 6.0) * m.mu * W * H)   # + q L^2 / (2 kappa G A)
-    return {"order": order, "layers": layers, "nu": nu, "nodes": model.node_count,
+    return {"order": order, "layers": layers, "nu": nu, "nodes": model.node_count, "mass": mass,
             "tets": model.tet_count, "delta_mm": -u[2] * 1e3, "timoshenko_mm": timo * 1e3,
             "wall_s": time.perf_counter() - start}
 
@@ -94,55 +95,62 @@ def richardson(h, d) -> tuple[float, float]:
     return float(d[2] - C * h[2] ** p), float(p)
 
 
+FAMILIES = (("P2", 2, "consistent", (2, 3, 4)), ("P2 lumped", 2, "lumped", (2, 3, 4)),
+            ("P1", 1, "lumped", (4, 6, 8)))
+"""(label, order, pressure mass, elements through the height) of the cantilever table."""
+
+
 def run_cantilever(args) -> int:
-    rows = []
+    rows = {}
     for nu in args.nu:
-        for order, layer_set in ((2, (2, 3, 4)), (1, (4, 6, 8))):
+        for label, order, mass, layer_set in FAMILIES:
             for n in layer_set:
-                r = cantilever(order, n, nu)
-                rows.append(r)
-                print(f"  P{order} nu {nu} layers {n}: {r['delta_mm']:.5f} mm "
-                      f"({r['wall_s']:.0f} s)", file=sys.stderr)
+                r = cantilever(order, n, nu, mass)
+                rows.setdefault((nu, label), []).append(r)
+                print(f"  {label} nu {nu} layers {n}: {r['delta_mm']:.5f} mm "
+                      f"({r['wall_s']:.0f} s)", file=sys.stderr, flush=True)
     lines = [f"Command: `python tools/validate_p2.py cantilever` ({_machine()}). The "
              "cantilever scene (118 x 10 x 5 mm, clamp 12 mm, gravity 0.005 m/s^2), grid "
              "5/n mm for n elements through the height, Newton to 1e-7; deflection at the "
-             "end face's centre. Reference of each family: its Richardson extrapolation "
-             "d0 through its three meshes (observed order p). Theory: Euler-Bernoulli + "
-             "Timoshenko shear.", "",
-             "| nu | element | n = elements through the height: deflection [mm] | d0 [mm] "
-             "| p | finest / d0 | coarsest / P2's d0 | theory [mm] |", "|---|---|---|---|---|---|---|---|"]
-    summary = {}
+             "end face's centre. P2: quadratic tets with the consistent pressure mass "
+             "(Taylor-Hood P2/P1); P2 lumped: the corner volume v_a / V_a (what the "
+             "explicit solver steps); P1: linear tets, nodal volume, element strain. d0: "
+             "each family's Richardson extrapolation through its three meshes (observed "
+             "order p). Theory: Euler-Bernoulli + Timoshenko shear.", "",
+             "| nu | element | n: deflection [mm] | d0 [mm] | p | coarsest / P2's d0 "
+             "| theory [mm] |", "|---|---|---|---|---|---|---|"]
+    notes = []
     for nu in args.nu:
-        d0_p2 = None
-        for order in (2, 1):
-            sel = [r for r in rows if r["nu"] == nu and r["order"] == order]
-            hs = [1.0 / r["layers"] for r in sel]
-            d0, p = richardson(hs, [r["delta_mm"] for r in sel])
-            if order == 2:
-                d0_p2 = d0
-            summary[(nu, order)] = (d0, p, sel)
+        d0_ref = None
+        for label, *_ in FAMILIES:
+            sel = rows[(nu, label)]
+            d0, p = richardson([1.0 / r["layers"] for r in sel], [r["delta_mm"] for r in sel])
+            d0_ref = d0 if d0_ref is None else d0_ref
             cells = ", ".join(f"{r['layers']}: {r['delta_mm']:.4f}" for r in sel)
-            lines.append(f"| {nu} | P{order} | {cells} | {d0:.4f} | {p:.2f} | "
-                         f"{sel[-1]['delta_mm'] / d0:.4f} | {sel[0]['delta_mm'] / d0_p2:.4f} | "
-                         f"{sel[0]['timoshenko_mm']:.4f} |")
-    lines.append("")
-    for nu in args.nu:
-        (d2, _, s2), (d1, _, _) = summary[(nu, 2)], summary[(nu, 1)]
-        lines.append(f"- nu = {nu}: P1's extrapolation / P2's = {d1 / d2:.4f}; P2 with 2 "
-                     f"elements through the height / P2's extrapolation = "
-                     f"{s2[0]['delta_mm'] / d2:.4f} ({s2[0]['nodes']:,} nodes).")
-    lines.append("")
-    lines.append("Meshes: " + "; ".join(
-        f"P{r['order']} n={r['layers']}: {r['nodes']:,} nodes, {r['wall_s']:.0f} s"
-        for r in rows if r["nu"] == args.nu[0]) + ".")
+            lines.append(f"| {nu} | {label} | {cells} | {d0:.4f} | {p:.2f} | "
+                         f"{sel[0]['delta_mm'] / d0_ref:.4f} | {sel[0]['timoshenko_mm']:.4f} |")
+            if label == "P1":
+                notes.append(f"- nu = {nu}: P1's extrapolation / P2's = {d0 / d0_ref:.4f}; "
+                             f"P2 with 2 elements through the height / P2's extrapolation "
+                             f"= {rows[(nu, 'P2')][0]['delta_mm'] / d0_ref:.4f}.")
+    lines += ["", *notes, "", "Meshes (nu = %g): " % args.nu[0] + "; ".join(
+        f"{label} n={r['layers']}: {r['nodes']:,} nodes, {r['wall_s']:.0f} s"
+        for label, *_ in FAMILIES for r in rows[(args.nu[0], label)]) + "."]
     write_section("Quadratic tetrahedra: cantilever", "\n".join(lines) + "\n")
     return 0
 
 
-def finger(order: int, h_mm: float, layers: int, pressures, contact: bool, log) -> dict:
+FINGER_TOL = 1e-6
+"""Newton tolerance of the finger solves (1e-7 costs a third more iterations; the tip
+moves by under 1e-4 of itself between the two, measured on the 6 mm P2 finger)."""
+
+
+def finger(order: int, h_mm: float, layers: int, pressures, contact: bool, log,
+           mass: str = "consistent") -> dict:
     """Tip motion u(p) = tip(p) - tip(0) [mm] of the finger, quasi-static."""
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
-                                   f"mesh.order={order}", f"contact.enabled={str(contact).lower()}"])
+                                   f"mesh.order={order}", f"contact.enabled={str(contact).lower()}",
+                                   f'solver.pressure_mass="{mass}"', 'solver.kind="implicit"'])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
     solver = SolverStatic(model, scene.solver,
@@ -154,12 +162,12 @@ def finger(order: int, h_mm: float, layers: int, pressures, contact: bool, log) 
     for p in [0.0, *pressures]:
         control = model.control()
         control.set_pressure(p * 1e3)
-        res = solver.solve(state, control, tol=TOL, previous=previous)
+        res = solver.solve(state, control, tol=FINGER_TOL, previous=previous)
         previous = control
         tip = probes.read(state.positions())[0]
         tip0 = tip if tip0 is None else tip0
         out[p] = ((tip - tip0) * 1e3).tolist()
-        log(f"  P{order} {h_mm} mm x{layers} contact {contact}: {p:5.1f} kPa  u = "
+        log(f"  P{order} {mass} {h_mm} mm x{layers} contact {contact}: {p:5.1f} kPa  u = "
             f"{np.round(out[p], 3)} mm  ({res.iterations} its, "
             f"{time.perf_counter() - start:.0f} s)")
     return {"order": order, "h_mm": h_mm, "layers": layers, "contact": contact,
@@ -175,18 +183,20 @@ def run_finger(args) -> int:
         print(text, file=sys.stderr, flush=True)
 
     for spec in args.meshes:
-        order, h, layers = spec.split(":")
+        order, h, layers, *mass = spec.split(":")
         for contact, pressures in ((False, args.off_kpa), (True, args.on_kpa)):
             key = f"{spec}:{int(contact)}"
             if key in done:
                 continue
-            done[key] = finger(int(order), float(h), int(layers), pressures, contact, log)
+            done[key] = finger(int(order), float(h), int(layers), pressures, contact, log,
+                               *mass)
             cache.write_text(json.dumps(done))   # finished meshes survive an interrupt
     ref_spec = args.meshes[0]
     lines = [f"Command: `python tools/validate_p2.py finger --meshes {' '.join(args.meshes)}` "
-             f"({_machine()}). Quasi-static (Newton, tolerance 1e-7), the default finger "
+             f"({_machine()}). Quasi-static (Newton, tolerance 1e-6), the default finger "
              "geometry; u(p) = tip(p) - tip(0), the motion pressure makes after the gravity "
-             "settle. Error = |u - u_ref| / |u_ref| against the reference "
+             "settle. P2: consistent pressure mass unless marked lumped. Error = |u - u_ref| / "
+             "|u_ref| against the reference "
              f"P{ref_spec.split(':')[0]} at {ref_spec.split(':')[1]} mm with "
              f"{ref_spec.split(':')[2]} elements through the walls (first row). Contact off "
              f"at {', '.join(f'{p:g}' for p in args.off_kpa)} kPa, on at "
@@ -197,7 +207,7 @@ def run_finger(args) -> int:
         + " | wall [s] |")
     lines.append("|---|---|---|---|" + "---|" * len(cols) + "---|")
     for spec in args.meshes:
-        order, h, layers = spec.split(":")
+        order, h, layers, *mass = spec.split(":")
         cells, wall = [], 0.0
         for c, p in cols:
             r, ref = done[f"{spec}:{int(c)}"], done[f"{ref_spec}:{int(c)}"]
@@ -207,7 +217,8 @@ def run_finger(args) -> int:
             cells.append(f"{np.linalg.norm(u):.3f} ({100 * err:.2f} %)")
         for c in (False, True):
             wall += done[f"{spec}:{int(c)}"]["wall_s"]
-        lines.append(f"| P{order} | {h} | {layers} | {done[f'{spec}:0']['nodes']:,} | "
+        label = f"P{order}" + (f" {mass[0]}" if mass and order == "2" else "")
+        lines.append(f"| {label} | {h} | {layers} | {done[f'{spec}:0']['nodes']:,} | "
                      + " | ".join(cells) + f" | {wall:.0f} |")
     write_section("Quadratic tetrahedra: finger", "\n".join(lines) + "\n")
     return 0
@@ -219,10 +230,11 @@ def main(argv=None) -> int:
     c = sub.add_parser("cantilever")
     c.add_argument("--nu", type=float, nargs="+", default=[0.3, 0.49, 0.499])
     f = sub.add_parser("finger")
-    f.add_argument("--meshes", nargs="+", default=["2:3:2", "2:6:1", "1:6:1", "1:3:2"],
-                   help="order:grid_mm:layers, the reference first")
+    f.add_argument("--meshes", nargs="+", default=["2:3:2", "2:6:1", "2:6:1:lumped", "1:6:1", "1:3:2", "1:2:2"],
+                   help="order:grid_mm:layers[:lumped|consistent] (P2's pressure mass, default "
+                        "consistent), the reference first")
     f.add_argument("--off-kpa", type=float, nargs="+", default=[2.0, 4.0])
-    f.add_argument("--on-kpa", type=float, nargs="+", default=[2.0, 4.0, 6.0, 8.0, 9.0, 10.0])
+    f.add_argument("--on-kpa", type=float, nargs="+", default=[2.0, 4.0, 6.0, 8.0, 10.0])
     f.add_argument("--cache", default="validate_p2_finger.json",
                    help="finished meshes are kept here and not rerun")
     args = ap.parse_args(argv)

@@ -435,6 +435,16 @@ class SolverConfig:
     """Warp device: ``cpu`` or ``cuda:N``."""
     volumetric: str = _key("volumetric", str, rule=choice("nodal", "element"), default="nodal")
     """``nodal``: locking-free nodal-averaged volume; ``element``: per-tet volume term."""
+    pressure_mass: str = _key("pressure_mass", str, rule=choice("auto", "consistent", "lumped"),
+                              default="auto")
+    """Quadratic elements (``[mesh] order = 2``): how the corner-node volume ratio is read
+    from the element volumes. ``consistent``: the L2 projection with the consistent P1
+    mass (the Taylor-Hood P2/P1 element; Newton solvers); ``lumped``: v_a / V_a, local,
+    what the explicit solver steps; ``auto``: consistent for the static and implicit
+    solvers, lumped for the explicit one. On the cantilever at nu = 0.3 with two elements
+    through the height, lumped is 7 % soft and consistent within 0.1 % of the extrapolated
+    answer; on the finger (nu = 0.49) they differ by 0.1 % (VALIDATION.md, "Quadratic
+    tetrahedra")."""
     deviatoric: str = _key("deviatoric", str, rule=choice("auto", "edge", "element"),
                            default="auto")
     """Strain of the deviatoric (shape-changing) energy: ``edge``, smoothed over edge
@@ -495,6 +505,10 @@ class SolverConfig:
     """Implicit solver: Newton iterations of one step before the step is halved."""
 
     def check(self, s="solver"):
+        if self.kind == "explicit" and self.pressure_mass == "consistent":
+            _fail(s, "pressure_mass", self.pressure_mass,
+                  "is not available with kind = \"explicit\" (its step is local); use "
+                  "\"lumped\" or \"auto\"")
         if self.kind == "xpbd" and self.deviatoric == "edge":
             _fail(s, "deviatoric", self.deviatoric,
                   "is not available with kind = \"xpbd\" (its constraints are per element); "

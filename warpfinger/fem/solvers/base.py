@@ -24,7 +24,7 @@ import numpy as np
 import warp as wp
 
 from warpfinger.errors import WarpfingerError
-from warpfinger.kernels import fem
+from warpfinger.kernels import fem, fem_p2
 from warpfinger.fem.model import Control, Model, State
 
 
@@ -311,6 +311,10 @@ class Solver:
                   outputs=[self._bad], device=m.device)
         wp.launch(fem.check_tets_kernel, dim=m.tet_count,
                   inputs=[state.particle_q, m.tet_indices], outputs=[self._bad], device=m.device)
+        if m.element.order == 2:  # also J <= 0 at a quadrature point (curved elements)
+            wp.launch(fem_p2.p2_check_kernel, dim=m.tet_count,
+                      inputs=[state.particle_q, state.particle_q_lo, m.tet_indices,
+                              m.qp_gradients], outputs=[self._bad], device=m.device)
         bad_tet, bad_node, fast_node = (int(v) for v in self._bad.numpy())
         where = f"step {step}, t = {time:.6g} s"
         if bad_node < m.node_count:
@@ -352,7 +356,7 @@ class Solver:
         if self._last_good is None:
             return None, ""
         m = self.model
-        x = self._last_good.numpy().astype(np.float64)[m.mesh.tets]
+        x = self._last_good.numpy().astype(np.float64)[m.mesh.tets[:, :4]]  # corner tets
         J = np.linalg.det(x[:, 1:] - x[:, :1]) / 6.0 / m.tet_rest_volume_np
         e = int(np.argmin(J))
         step, time = self._last_good_at
@@ -362,6 +366,13 @@ class Solver:
                    f"({centre[0]:.1f}, {centre[1]:.1f}, {centre[2]:.1f}) mm)")
 
     def _tet_volume_ratio(self, state: State, e: int) -> float:
+        """J of element e: v / V of a linear tet, the least det F_eq over the quadrature
+        points of a quadratic one."""
+        m = self.model
+        if m.qp_gradients_np is not None:
+            x = state.positions()[m.mesh.tets[e]]
+            return float(np.min(np.linalg.det(np.einsum("ai,qaj->qij", x,
+                                                        m.qp_gradients_np[e]))))
         x = state.positions()[self.model.mesh.tets[e]]
         v = np.linalg.det((x[1:] - x[0]).T) / 6.0
         return float(v / self.model.tet_rest_volume_np[e])

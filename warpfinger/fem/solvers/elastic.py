@@ -116,6 +116,7 @@ class ElasticForces:
         N, Nu, Nv = triangle6_shape(uv)
         self.tri = [wp.array(np.ascontiguousarray(a, dtype=np.float32), dtype=float, device=d)
                     for a in (N, Nu, Nv, w)]
+        self.qp_F = wp.zeros(model.tet_count * 4, dtype=wp.mat33, device=d)  # pass A -> B
         self.face6_count = (0 if model.pressure_faces6 is None
                             else int(model.pressure_faces6.shape[0]))
 
@@ -144,11 +145,11 @@ class ElasticForces:
             if elastic:
                 launch(fem_p2.p2_volume_scatter_kernel, m.tet_count,
                        [state.particle_q, state.particle_q_lo, m.tet_indices, m.qp_gradients,
-                        m.qp_weights, self.bary], [state.node_volume])
+                        m.qp_weights, self.bary], [state.node_volume, self.qp_F])
                 launch(fem_p2.p2_force_kernel, m.tet_count,
-                       [state.particle_q, state.particle_q_lo, m.tet_indices, m.qp_gradients,
-                        m.qp_weights, self.bary, state.node_volume, self.node_inv_rest_volume,
-                        m.c10, m.c20, m.c30, m.bulk], [state.particle_f])
+                       [self.qp_F, m.tet_indices, m.qp_gradients, m.qp_weights, self.bary,
+                        state.node_volume, self.node_inv_rest_volume, m.c10, m.c20, m.c30,
+                        m.bulk], [state.particle_f])
             if control is not None and self.face6_count:
                 launch(fem_p2.p2_pressure_force_kernel, self.face6_count,
                        [state.particle_q, state.particle_q_lo, m.pressure_faces6,
@@ -245,7 +246,8 @@ class ElasticForces:
         vol = wp.zeros(m.node_count, dtype=float, device=d)
         wp.launch(fem_p2.p2_volume_scatter_kernel, dim=m.tet_count,
                   inputs=[state.particle_q, state.particle_q_lo, m.tet_indices, m.qp_gradients,
-                          m.qp_weights, self.bary], outputs=[vol], device=d)
+                          m.qp_weights, self.bary],
+                  outputs=[vol, wp.empty_like(self.qp_F)], device=d)
         e_node = wp.zeros(m.corner_count, dtype=float, device=d)
         wp.launch(fem.node_volume_energy_kernel, dim=m.corner_count,  # corners: 0 .. n - 1
                   inputs=[vol, m.node_rest_volume, m.bulk], outputs=[e_node], device=d)

@@ -23,6 +23,17 @@ the tangent, ``kernels.fem.stable_dt_kernel``), then lowered by each force term'
 flatten. The default safety (``DEFAULT_CFL``) comes from the measured ratio of
 2 / omega_max to the estimate (docs/method.md, "Time integration"; VALIDATION.md,
 "Solvers: measurements behind the defaults").
+
+Quadratic tets (``model.element.order == 2``, :class:`P2StepEstimate`): the element
+eigenvalue bound dt_e = 2 / sqrt(lambda_max(K_e, M_e)), K_e an element bound of the
+linearised stiffness at rest (small-strain deviatoric part with mu0 = 2 C10 under the
+4-point rule, and a Cauchy-Schwarz element bound of the corner-averaged volumetric term,
+:func:`p2_element_dt`) and M_e the element's HRZ masses, from a batched 30 x 30
+eigenproblem on the host; max_e lambda_e bounds the assembled eigenvalue (Irons' element
+eigenvalue theorem), so min_e dt_e is a lower bound of 2 / omega_max at rest (measured
+2 / omega_max = 1.9-2.1 times it; VALIDATION.md has no P2 rows yet).
+In a deformed state each dt_e follows the P1 estimate of its eight linear sub-tetrahedra
+(``kernels.fem_p2.p2_step_rate_kernel``, calibrated to dt_e at rest).
 """
 
 from __future__ import annotations
@@ -32,7 +43,7 @@ import math
 import numpy as np
 import warp as wp
 
-from warpfinger.kernels import fem
+from warpfinger.kernels import fem, fem_p2
 from warpfinger.fem.model import Control, Model, State
 from warpfinger.fem.solvers.base import SimulationError, Solver, device_terms
 from warpfinger.fem.solvers.elastic import (_VOLUMETRIC, ElasticForces,  # noqa: F401
@@ -40,7 +51,7 @@ from warpfinger.fem.solvers.elastic import (_VOLUMETRIC, ElasticForces,  # noqa:
 from warpfinger.fem.solvers.relax import RelaxResult
 
 __all__ = ["SolverExplicit", "SimulationError", "RelaxResult", "DEFAULT_CFL",
-           "deviatoric_scheme", "tet_metric"]
+           "deviatoric_scheme", "tet_metric", "P2StepEstimate", "p2_element_dt"]
 
 DEFAULT_CFL = {"nodal": 0.75, "element": 0.5}
 """``cfl_safety`` when the config gives none, by volumetric scheme: the measured
@@ -84,6 +95,7 @@ class SolverExplicit(Solver):
         self.damping = float(getattr(config, "damping", 0.0))
         self._monitor = wp.zeros(6, dtype=float, device=model.device)
         self._launch_cache: dict = {}
+        self._p2_step = P2StepEstimate(model) if self.forces.quadratic else None
 
     @property
     def domains(self):
@@ -163,6 +175,17 @@ class SolverExplicit(Solver):
             dt = term.limit_dt(state, dt)
         return self.cfl_safety * dt
 
+    def element_dt(self, state: State, bulk: float) -> float:
+        """min_e dt_e [s] before any safety factor or term: ``kernels.fem.stable_dt_kernel``
+        for linear tets, :class:`P2StepEstimate` for quadratic ones.
+
+        Raises:
+            SimulationError: if no element has positive volume.
+        """
+        if self._p2_step is None:
+            return super().element_dt(state, bulk)
+        return self._p2_step.dt(state, bulk)
+
     def refresh_dt(self, state: State) -> float:
         """The element estimate alone [s] (no force terms): what the stepping loop follows
         within a frame. The terms' bounds (the contact's Gershgorin bound queries the
@@ -182,6 +205,109 @@ class SolverExplicit(Solver):
         wp.launch(fem.residual_kernel, dim=m.node_count,
                   inputs=[state.particle_f, m.node_mass, m.fixed_mask, m.gravity],
                   outputs=[out], device=m.device)
+
+
+def p2_element_dt(model: Model, bulk: float, chunk: int = 2048) -> np.ndarray:
+    """dt_e = 2 / sqrt(lambda_max(K_e, M_e)) [s] of every quadratic element at rest, (E,).
+
+    K_e bounds the element's share of the linearised stiffness at rest (zero stress, so no
+    geometric part): the deviatoric part of small-strain isotropic elasticity with
+    mu0 = 2 C10 under the 4-point rule, block (a, b) = sum_q w_eq [mu (G_a . G_b) I +
+    mu G_b G_a^T - (2 mu / 3) G_a G_b^T] (G = ``model.qp_gradients_np``), plus the element
+    bound of the corner-averaged volumetric term: with dv_ec = b_ec . du, b_ec =
+    sum_q w_eq L_c(xi_q) G_eq, Cauchy-Schwarz over the elements of corner c,
+    (sum_e dv_ec)^2 / V_c <= sum_e dv_ec^2 / V_ec (V_ec = V_e / 4, sum_e V_ec = V_c), gives
+    sum_c (K / V_ec) b_ec b_ec^T per element, at most (and at uniform divergence equal to)
+    the full 4-point bulk term K sum_q w_eq G_a G_b^T. M_e = diag of the element's HRZ
+    masses (corners rho V_e / 36, edge nodes 4 rho V_e / 27, V_e the corner-tet volume);
+    lambda_max is the largest eigenvalue of M_e^-1/2 K_e M_e^-1/2 (``np.linalg.eigvalsh``,
+    batched in chunks). Summing, u^T K u <= sum_e lambda_e u^T M_e u (Irons), so
+    min_e dt_e <= 2 / omega_max at rest.
+    """
+    G, W = model.qp_gradients_np, model.qp_weights_np
+    mu = 2.0 * model.c10
+    V = model.tet_rest_volume_np
+    xi, _ = model.element.quadrature(model.element.quadrature_degree)
+    bary = np.column_stack([1.0 - xi.sum(axis=1), xi])  # L_c(xi_q), (q, 4)
+    share = np.array([1.0 / 36.0] * 4 + [4.0 / 27.0] * 6)
+    out = np.empty(len(V))
+    eye = np.eye(3)
+    for s in range(0, len(V), chunk):
+        g, w, v = G[s:s + chunk], W[s:s + chunk], V[s:s + chunk]
+        gg = np.einsum("eqak,eqbk,eq->eab", g, g, w)
+        K = mu * np.einsum("eab,ij->eaibj", gg, eye)
+        K += mu * np.einsum("eqaj,eqbi,eq->eaibj", g, g, w)
+        K -= (2.0 * mu / 3.0) * np.einsum("eqai,eqbj,eq->eaibj", g, g, w)
+        b = np.einsum("eq,qc,eqai->ecai", w, bary, g)
+        K += bulk * np.einsum("ecai,ecbj,e->eaibj", b, b, 4.0 / v)
+        n = len(g)
+        m = model.density * v[:, None] * share[None, :]  # (n, 10)
+        r = np.repeat(1.0 / np.sqrt(m), 3, axis=1)  # (n, 30)
+        A = K.reshape(n, 30, 30) * r[:, :, None] * r[:, None, :]
+        out[s:s + chunk] = 2.0 / np.sqrt(np.linalg.eigvalsh(A)[:, -1])
+    return out
+
+
+class P2StepEstimate:
+    """Stable-step estimate of quadratic tets: the element eigenvalue bound at rest
+    (:func:`p2_element_dt`), carried to the current state by the sub-tet P1 estimate.
+
+    dt_e(x) = sqrt(kappa_e / r_e(x)), r_e the largest P1 rate (c / l)^2 + W''|g|^2 / (rho h^2)
+    over the element's eight linear sub-tets (``fem_p2.p2_step_rate_kernel``) and
+    kappa_e = dt_e(rest)^2 r_e(rest), so that it is the eigenvalue bound at rest and scales
+    as the P1 estimate when elements stretch, flatten or stiffen. One calibration (host
+    eigenproblems, then one launch) per bulk modulus asked for.
+    """
+
+    def __init__(self, model: Model):
+        from warpfinger.fem.elements.p2 import SUB_TETS
+
+        self.model = model
+        d = model.device
+        X = model.rest_positions_np[model.mesh.tets[:, SUB_TETS]]  # (E, 8, 4, 3)
+        dm = np.swapaxes(X[:, :, 1:] - X[:, :, :1], 2, 3)
+        ok = np.linalg.det(dm) > 0
+        inv = np.zeros_like(dm)
+        inv[ok] = np.linalg.inv(dm[ok])
+        self.sub_tets = wp.array(SUB_TETS.astype(np.int32), dtype=wp.int32, device=d)
+        self.sub_dm_inv = wp.array(inv.reshape(-1, 3, 3).astype(np.float32), dtype=wp.mat33,
+                                   device=d)
+        self.rate2 = wp.zeros(model.tet_count, dtype=float, device=d)
+        self.dt_min = wp.zeros(1, dtype=float, device=d)
+        self._kappa: dict[float, wp.array] = {}
+
+    def _launch(self, x: wp.array, kappa: wp.array, bulk: float) -> float:
+        m = self.model
+        self.dt_min.fill_(np.inf)
+        wp.launch(fem_p2.p2_step_rate_kernel, dim=m.tet_count,
+                  inputs=[x, m.tet_indices, self.sub_tets, self.sub_dm_inv, kappa, m.c10,
+                          m.c20, m.c30, bulk, m.density],
+                  outputs=[self.rate2, self.dt_min], device=m.device)
+        return float(self.dt_min.numpy()[0])
+
+    def kappa(self, bulk: float) -> wp.array:
+        """kappa_e = dt_e(rest)^2 r_e(rest) [-] for ``bulk`` (computed once)."""
+        bulk = float(bulk)
+        if bulk not in self._kappa:
+            m = self.model
+            ones = wp.full(m.tet_count, 1.0, dtype=float, device=m.device)
+            self._launch(m.rest_positions, ones, bulk)
+            r = self.rate2.numpy().astype(np.float64)
+            k = p2_element_dt(m, bulk) ** 2 * r
+            self._kappa[bulk] = wp.array(k.astype(np.float32), dtype=float, device=m.device)
+        return self._kappa[bulk]
+
+    def dt(self, state: State, bulk: float) -> float:
+        """min_e dt_e [s] at ``state``.
+
+        Raises:
+            SimulationError: if no element has positive volume.
+        """
+        dt = self._launch(state.particle_q, self.kappa(bulk), bulk)
+        if not math.isfinite(dt):
+            raise SimulationError("no element with positive volume: cannot estimate a time "
+                                  "step", step=0, time=0.0)
+        return dt
 
 
 class _ForceProbe:

@@ -65,6 +65,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from warpfinger.fem.assembly import Assembler, block_indices
 from warpfinger.fem.model import Model, State, Control
@@ -76,6 +77,16 @@ from warpfinger.fem.solvers.linear import SingularSystem, make_linear_solver, si
 
 _H = 1.0e-30
 """Complex step [m]: far below any length, so Im f(x + i h) / h is f'(x) to rounding."""
+
+
+def pressure_mass_scheme(config) -> str:
+    """The corner volume's pressure mass of ``config``: ``auto`` is ``lumped`` for the
+    explicit solver (whose settle and quasi-static frames then solve its own discrete
+    model) and ``consistent`` for the others."""
+    value = getattr(config, "pressure_mass", "auto")
+    if value != "auto":
+        return value
+    return "lumped" if getattr(config, "kind", "implicit") == "explicit" else "consistent"
 
 
 class NewtonFailure(SimulationError):
@@ -205,7 +216,8 @@ class SolverStatic:
         self.clamp = Clamp(ref.fixed)
         """Held components (``ref.fixed``, by reference) and their elimination."""
         self.free = self.clamp.free
-        self.terms = model_terms(model, ref, self.family, contact=contact)
+        self.terms = model_terms(model, ref, self.family, contact=contact,
+                                 pressure_mass=pressure_mass_scheme(config))
         """Energy terms of the potential (``warpfinger.fem.terms``): the nonlinear ones make
         ``energy``, ``residual`` and ``tangent_parts``, the linear ones (gravity, point
         load) the constant force of ``_loads``."""
@@ -216,6 +228,9 @@ class SolverStatic:
         vol = next((t for t in self.terms if hasattr(t, "node_stiffness")), None)
         self._node_stiffness = (vol.node_stiffness if vol is not None     # d^2 E / d v_a^2
                                 else ref.bulk / ref.node_rest_volume)
+        self._coupling_inverse = None
+        """C of the augmented system where the volume coupling is B^T C^-1 B with C not
+        diagonal (the consistent pressure mass); None: C = diag(V_a / K)."""
         self._shape = (3 * n, 3 * n)
         self.continuations = 0
         """Solves that passed a limit point by pseudo-transient continuation."""
@@ -268,7 +283,9 @@ class SolverStatic:
         """K = -dr/dx (3n x 3n), exact but for the contact curvature (module docstring)."""
         K, B = self.tangent_parts(x, pressure)
         if B is not None:
-            K = K + (B.T @ sp.diags(self._node_stiffness) @ B)
+            C = self._coupling_inverse
+            K = K + (B.T @ sp.diags(self._node_stiffness) @ B if C is None else
+                     sp.csr_matrix(B.T @ spla.splu(C.tocsc()).solve(B.toarray())))
         return K.tocsr()
 
     def _patterns(self):
@@ -297,6 +314,8 @@ class SolverStatic:
         loads = self._at(pressure)
         parts = [term.hessian(x, loads) for term in self._nonlinear()]
         K, low_rank = self._assembler.assemble(parts)
+        if low_rank is not None and sp.issparse(low_rank[1]):
+            self._coupling_inverse = low_rank[1]
         return K, (None if low_rank is None else low_rank[0])
 
     def complex_step_tangent_parts(self, x: np.ndarray, pressure):
@@ -666,7 +685,8 @@ class SolverStatic:
             A, rhs = K.tocsr(), r
         else:
             diag = np.abs(K.diagonal()) + (B.multiply(B)).T @ self._node_stiffness
-            C = sp.diags(1.0 / self._node_stiffness)
+            C = (sp.diags(1.0 / self._node_stiffness) if self._coupling_inverse is None
+                 else self._coupling_inverse)
             A = sp.bmat([[K, B.T], [B, -C]], format="csr")
             rhs = np.concatenate([r, np.zeros(B.shape[0])])
         pad = np.zeros(A.shape[0] - len(r))

@@ -36,7 +36,8 @@ TERMS: dict[str, type[EnergyTerm]] = {
 """Term class of each name (``EnergyTerm.name``)."""
 
 
-def model_terms(model, ref, family, *, contact=None, substrate=None) -> list[EnergyTerm]:
+def model_terms(model, ref, family, *, contact=None, substrate=None,
+                pressure_mass: str = "lumped") -> list[EnergyTerm]:
     """The terms of ``model``: deviatoric Yeoh, the volumetric scheme of ``ref``, pressure
     (if the model has cavity faces), gravity, the point load (if it has load nodes),
     contact and substrate (if given: a ``ContactPenalty``, a ``SubstrateStrip``).
@@ -55,7 +56,7 @@ def model_terms(model, ref, family, *, contact=None, substrate=None) -> list[Ene
                              "deviatoric strain (deviatoric = \"element\" or \"auto\") apply")
         qp = QuadraturePoints.from_model(model)
         terms = [TERMS["yeoh-qp"](family, qp, ref.c10, ref.c20, ref.c30),
-                 TERMS["volumetric-corner"](family, qp, ref.bulk)]
+                 TERMS["volumetric-corner"](family, qp, ref.bulk, pressure_mass)]
         faces6 = model.mesh.pressure_faces6
         if faces6 is not None and len(faces6):
             terms.append(TERMS["pressure-curved"](family, faces6, model.mesh.pressure_face6_cavity))

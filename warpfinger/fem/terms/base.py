@@ -46,7 +46,8 @@ class HessianBlocks:
     low_rank: tuple | None = None
     """(B, w): a further part B^T diag(w) B, B sparse (m, 3 node_count), w (m,) [N/m]
     (the nodal volume's rank-one parts, which couple a node's second ring; solvers keep
-    it factored, see ``SolverStatic._descent``)."""
+    it factored, see ``SolverStatic._descent``); or (B, C) with C a sparse (m, m) matrix:
+    the part B^T C^-1 B (the consistent pressure mass of ``VolumetricCorner``)."""
     matrix: sp.spmatrix | None = None
     """A further part given as a sparse (3 node_count)^2 matrix (couplings of more nodes
     than one block holds, e.g. the edge-smoothed strain's G^T C G)."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from warpfinger.fem.terms.base import EnergyTerm, HessianBlocks
 from warpfinger.fem.terms.quadrature import (QuadraturePoints, cofactor,
@@ -25,18 +26,28 @@ from warpfinger.fem.terms.quadrature import (QuadraturePoints, cofactor,
 
 
 class VolumetricCorner(EnergyTerm):
-    """U(v_a / V_a) per corner node of ``qp.cells`` (corners its first four columns).
+    """U(J) of a corner-node (P1) volume-ratio field on ``qp.cells`` (corners first).
 
     Args:
         family: The element family (P2).
         qp: Its :class:`QuadraturePoints`.
         bulk: K [Pa].
+        pressure_mass: ``"lumped"``: J_a = v_a / V_a, E = sum_a V_a U(J_a) (local: what
+            the explicit solver can step); ``"consistent"``: the L2 projection of J onto
+            the corner hats, j = M^-1 v with M_ab = int L_a L_b, and
+            E = int U(j_h) = K/2 (v - V)^T M^-1 (v - V) (Taylor-Hood P2/P1 exactly; the
+            lumped mass biases J_a at a boundary node toward the interior, which at
+            nu = 0.3 leaves a two-element-thick beam several percent soft).
     """
 
     name = "volumetric-corner"
 
-    def __init__(self, family, qp: QuadraturePoints, bulk: float):
+    def __init__(self, family, qp: QuadraturePoints, bulk: float,
+                 pressure_mass: str = "lumped"):
+        if pressure_mass not in ("lumped", "consistent"):
+            raise ValueError(f"pressure_mass = {pressure_mass!r}: 'lumped' or 'consistent'")
         self.family, self.qp, self.bulk = family, qp, float(bulk)
+        self.pressure_mass = pressure_mass
         corners = qp.cells[:, :4]
         self.corner_count = int(corners.max(initial=-1)) + 1
         self._share = qp.weights[:, :, None] * qp.corner_weights[None]      # (E, q, 4)
@@ -55,6 +66,37 @@ class VolumetricCorner(EnergyTerm):
         self._b_indptr = np.searchsorted(uniq // n3, np.arange(self.corner_count + 1)).astype(np.int32)
         self._b_indices = (uniq % n3).astype(np.int32)
         self._n3 = n3
+        self.mass = None
+        """Consistent pressure mass M (corner_count^2) [m^3], CSR, and its factor."""
+        if pressure_mass == "consistent":
+            vol = qp.weights.sum(axis=1)                                     # V_e
+            local = (np.ones((4, 4)) + np.eye(4)) / 20.0                     # int L_a L_b / V_e
+            r = np.repeat(corners, 4, axis=1).ravel()
+            c = np.tile(corners, (1, 4)).ravel()
+            M = sp.coo_matrix(((vol[:, None, None] * local).ravel(), (r, c)),
+                              shape=(self.corner_count,) * 2).tocsc()
+            self.mass = M
+            self._mass_lu = spla.splu(M)
+
+    def _pressures(self, v):
+        """U'(j) at the corners: K (J_a - 1) (lumped) or K M^-1 (v - V) (consistent)."""
+        if self.mass is None:
+            return self.bulk * (v / self.rest_volume - 1.0)
+        return self.bulk * self._mass_lu.solve(v - self.rest_volume)
+
+    def augmented_block(self):
+        """C of the augmented Newton system [[K, B^T], [B, -C]]: the inverse of the
+        volume coupling, diag(V_a / K) or M / K."""
+        if self.mass is None:
+            return sp.diags(1.0 / self.node_stiffness)
+        return (self.mass / self.bulk).tocsr()
+
+    def coupling(self, B):
+        """B^T W B, W the volume coupling (K / V_a, or K M^-1: dense in B's columns,
+        for small systems and checks)."""
+        if self.mass is None:
+            return B.T @ sp.diags(self.node_stiffness) @ B
+        return sp.csr_matrix(B.T @ (self.bulk * self._mass_lu.solve(B.toarray())))
 
     def _jacobians(self, x):
         F = self.qp.deformation_gradients(x)
@@ -69,13 +111,12 @@ class VolumetricCorner(EnergyTerm):
                            minlength=self.corner_count)
 
     def _point_pressure(self, J):
-        Ja = self.corner_volumes(None, J) / self.rest_volume
-        u = self.bulk * (Ja - 1.0)                                            # U'(J_a)
+        u = self._pressures(self.corner_volumes(None, J))
         return np.einsum("qa,ea->eq", self.qp.corner_weights, u[self.qp.cells[:, :4]])
 
     def energy(self, x, loads=None):
-        v = self.corner_volumes(x)
-        return float(np.sum(0.5 * self.bulk * (v - self.rest_volume) ** 2 / self.rest_volume))
+        r = self.corner_volumes(x) - self.rest_volume
+        return float(0.5 * np.dot(r, self._pressures(r + self.rest_volume)))
 
     def gradient(self, x, loads=None):
         F, J = self._jacobians(x)
@@ -99,5 +140,5 @@ class VolumetricCorner(EnergyTerm):
 
     def hessian(self, x, loads=None):
         blocks, B, w = self.hessian_parts(x)
-        blocks.low_rank = (B, w)
+        blocks.low_rank = (B, w if self.mass is None else self.augmented_block())
         return blocks
