@@ -20,9 +20,10 @@ gradient of the energy as evaluated (dF/dx_0 = -sum_{a >= 1} G_a).
   ``p2_force_kernel`` (stresses and node forces from the stored F_eq).
 * Follower pressure on the curved 6-node cavity faces (wound out of the solid):
   E_p = sum_f (p_f / 3) sum_q w_q x . (x_u x x_v) (degree-4 rule, exact: minus p times the
-  enclosed volume for a closed cavity), with the force on face node a
-  -(p / 3) sum_q w_q [N_a (x_u x x_v) + N_a,u (x_v x x) + N_a,v (x x x_u)]
-  (``p2_pressure_force_kernel``).
+  enclosed volume for a closed cavity), whose gradient over a closed cavity is the
+  follower load: face node a gets -p sum_q w_q N_a (x_u x x_v) (``p2_pressure_force_kernel``;
+  the host term's form, ``fem.terms.pressure_curved``). It needs only edge vectors, so it
+  is free of the float32 cancellation of absolute positions.
 
 Also: the deviatoric energy per element (``p2_energy_kernel``), the current-state step of
 the eight linear sub-tets (``p2_step_rate_kernel``, ``solvers.explicit.P2StepEstimate``) and
@@ -190,29 +191,23 @@ def p2_pressure_force_kernel(
     """Follower pressure on a curved 6-node cavity face, added to f [N].
 
     At rule point q (``tri_*[q, a]``: N_a, dN_a/du, dN_a/dv; weights ``tri_w``, sum 1/2):
-    x = x_0 + sum_{a >= 1} N_a (x_a - x_0), x_u = sum_{a >= 1} N_a,u (x_a - x_0) (likewise
-    x_v), and face node a gets -(p / 3) w_q [N_a (x_u x x_v) + N_a,u (x_v x x) +
-    N_a,v (x x x_u)], minus the gradient of (p / 3) sum_q w_q x . (x_u x x_v).
+    x_u = sum_{a >= 1} N_a,u (x_a - x_0) (likewise x_v), and face node a gets
+    -p w_q N_a (x_u x x_v): the load p n dA with the quadratic shape functions, each
+    face's resultant -p times its curved area vector (``tri_N`` unused but for N_a).
     """
     t = wp.tid()
     i0 = faces[t, 0]
-    x0 = x[i0] + x_lo[i0]
-    s = pressure[face_cavity[t]] * (-1.0 / 3.0)
+    s = -pressure[face_cavity[t]]
     for q in range(tri_w.shape[0]):
-        xq = x0
         xu = wp.vec3(0.0)
         xv = wp.vec3(0.0)
         for a in range(1, 6):
             d = edge(x, x_lo, i0, faces[t, a])
-            xq = xq + tri_N[q, a] * d
             xu = xu + tri_Nu[q, a] * d
             xv = xv + tri_Nv[q, a] * d
-        sw = s * tri_w[q]
-        n = sw * wp.cross(xu, xv)
-        A = sw * wp.cross(xv, xq)
-        B = sw * wp.cross(xq, xu)
+        n = (s * tri_w[q]) * wp.cross(xu, xv)
         for a in range(6):
-            wp.atomic_add(f, faces[t, a], tri_N[q, a] * n + tri_Nu[q, a] * A + tri_Nv[q, a] * B)
+            wp.atomic_add(f, faces[t, a], tri_N[q, a] * n)
 
 
 @wp.kernel

@@ -64,8 +64,8 @@ def p2_reference(model, x, pressure=0.0):
 
     Formulas of the module docstring; V_c = sum_{e owns c} V_e / 4 from the float64 corner
     volumes. The gradient: sum_q w_eq P_eq G_eqa with P = P_dev + p_eq cof(F_eq),
-    p_eq = sum_c L_c(xi_q) K (v_c / V_c - 1); on face node a,
-    (p / 3) sum_q w_q [N_a (x_u x x_v) + N_a,u (x_v x x) + N_a,v (x x x_u)].
+    p_eq = sum_c L_c(xi_q) K (v_c / V_c - 1); on face node a, the follower load
+    p sum_q w_q N_a (x_u x x_v) (the energy's gradient over a closed cavity).
     """
     tets = np.asarray(model.mesh.tets, dtype=np.int64)
     G, W = model.qp_gradients_np, model.qp_weights_np
@@ -107,9 +107,7 @@ def p2_reference(model, x, pressure=0.0):
         xv = np.einsum("qa,fai->fqi", Nv, xf)
         nq = np.cross(xu, xv)
         e_p = float(pressure / 3 * np.einsum("q,fqi,fqi->", w, xq, nq))
-        g_f = pressure / 3 * (np.einsum("q,qa,fqi->fai", w, N, nq)
-                              + np.einsum("q,qa,fqi->fai", w, Nu, np.cross(xv, xq))
-                              + np.einsum("q,qa,fqi->fai", w, Nv, np.cross(xq, xu)))
+        g_f = pressure * np.einsum("q,qa,fqi->fai", w, N, nq)
         np.add.at(grad, faces.ravel(), g_f.reshape(-1, 3))
     return {"dev": e_dev, "vol": e_vol, "pressure": e_p}, grad
 
@@ -265,20 +263,17 @@ def test_closed_cavity_pressure_forces():
     faces = model.pressure_faces6.numpy().astype(np.int64)
     area, traction = curved_face_integrals(x, faces)
     gross = p * np.sum(np.linalg.norm(area, axis=1))
-    # Reference: sum_a N_a = 1, sum_a N_a,u = 0, so the resultant is
-    # -(p / 3) sum_f int (x_u x x_v) = 0 over a closed cavity. Rounding: 36 atomic terms
+    # Reference: sum_a N_a = 1, so the resultant is -p sum_f int (x_u x x_v) = 0 over a
+    # closed cavity. Rounding: 36 atomic terms
     # per face of size ~ p |x| |x_u| w, |x| / h ~ 20 times the face force: 1e3 u of gross.
     assert np.linalg.norm(fp.sum(axis=0)) <= 1e3 * U32 * gross
-    # Reference: on a closed surface the gradient of the enclosed volume is the consistent
-    # traction, f_a = -p sum_f int N_a n dA (the face-local terms N_a,u (x_v x x) +
-    # N_a,v (x x x_u) integrate by parts to 2 int N_a n plus edge terms that cancel between
-    # neighbouring faces). Same rounding budget per node.
+    # Reference: the follower load f_a = -p sum_f int N_a n dA, which on a closed surface
+    # is minus the gradient of p times the enclosed volume. Same rounding budget per node.
     expected = np.zeros_like(x)
     np.add.at(expected, faces.ravel(), (-p * traction).reshape(-1, 3))
     assert np.max(np.abs(fp - expected)) <= 1e3 * U32 * np.max(np.abs(expected))
-    # One face on its own: its resultant is -(p / 3) times its curved area vector (the
-    # face-local force; the other 2/3 of -p A_f arrive through the edge terms of the faces
-    # around it), to the same rounding.
+    # One face on its own: its resultant is -p times its curved area vector (p A on a
+    # curved face), to the same rounding.
     one = wp.array(faces[:1].astype(np.int32), dtype=wp.int32)
     cav = wp.zeros(1, dtype=wp.int32)
     state = model.state()
@@ -288,7 +283,7 @@ def test_closed_cavity_pressure_forces():
               inputs=[state.particle_q, state.particle_q_lo, one, cav,
                       wp.array([p], dtype=float), *solver.forces.tri], outputs=[f1])
     r = f1.numpy().astype(np.float64).sum(axis=0)
-    assert np.allclose(r, -p / 3 * area[0], rtol=0, atol=1e3 * U32 * p * np.linalg.norm(area[0]))
+    assert np.allclose(r, -p * area[0], rtol=0, atol=1e3 * U32 * p * np.linalg.norm(area[0]))
 
 
 def test_hrz_masses_are_positive_and_sum_to_the_body_mass():
