@@ -12,7 +12,6 @@ import math
 import numpy as np
 import pytest
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from warpfinger.fem.assembly import Assembler
 from warpfinger.fem.elements import TetP2
@@ -23,7 +22,7 @@ from warpfinger.fem.terms import Loads
 from warpfinger.fem.terms.pressure_curved import (FollowerPressureCurved, curved_area_vectors,
                                                   enclosed_volume6)
 from warpfinger.fem.terms.quadrature import QuadraturePoints
-from warpfinger.fem.terms.volumetric_corner import VolumetricCorner
+from warpfinger.fem.terms.volumetric_corner import VolumetricCorner, inf_sup_constant
 from warpfinger.fem.terms.yeoh_qp import YeohDeviatoricQP
 from warpfinger.geometry.boxes import BoxSolid
 from warpfinger.geometry.mesh import elevate
@@ -217,39 +216,19 @@ def test_curved_cavity_volume_and_area_vector_are_exact():
 
 # --- stability of the P2/P1 volume ----------------------------------------------------------
 
-def inf_sup(n: int, order: int = 2) -> float:
-    """beta_h of the pair (P2 displacement, corner-node pressure): the square root of the
-    smallest non-zero eigenvalue of B A^-1 B^T q = beta^2 M q on the unit cube, A the
-    vector Laplacian, B[a, b] = int L_a div N_b, M = diag(V_a) (the lumped pressure mass
-    the volumetric term uses), all boundary nodes held; the constant pressure is the
-    kernel that boundary condition leaves."""
-    mesh = _box_mesh(n, size=1.0, order=order)
+def inf_sup(n: int, pressure_mass: str = "lumped") -> float:
+    """beta_h of the corner-volume pair on the unit cube meshed n x n x n
+    (``volumetric_corner.inf_sup_constant``)."""
+    mesh = _box_mesh(n, size=1.0)
     scene = load_scene("cantilever", ["geometry.length_mm=20", "clamp.length_mm=1"])
-    model = build_model(scene, mesh)
-    qp = QuadraturePoints.from_model(model) if order == 2 else QuadraturePoints.of(
-        model.element, model.rest_positions_np, mesh.tets, 1)
-    G, w = qp.gradients, qp.weights
-    lap = np.einsum("eq,eqaj,eqbj->eab", w, G, G)                       # (E, k, k)
-    k = G.shape[2]
-    blocks = np.einsum("eab,ij->eaibj", lap, np.eye(3)).reshape(len(w), 3 * k, 3 * k)
-    from warpfinger.fem.terms.base import HessianBlocks
-
-    A, _ = Assembler(mesh.node_count).assemble([HessianBlocks(conn=qp.cells, blocks=blocks)])
-    vol = VolumetricCorner(model.element, qp, 1.0)
-    _, B, _ = vol.hessian_parts(model.rest_positions_np)
-    free = np.ones(3 * mesh.node_count, bool)
-    free[(3 * np.unique(mesh.surface_faces)[:, None] + np.arange(3)).ravel()] = False
-    Af, Bf = A.tocsc()[free][:, free], B.tocsr()[:, free]
-    S = Bf @ spla.splu(Af).solve(Bf.T.toarray())
-    Mh = 1.0 / np.sqrt(vol.rest_volume)
-    lam = np.sort(np.linalg.eigvalsh(Mh[:, None] * S * Mh[None, :]))
-    return float(np.sqrt(lam[1]))
+    return inf_sup_constant(build_model(scene, mesh), pressure_mass)
 
 
-def test_p2_p1_volume_is_inf_sup_stable():
+@pytest.mark.parametrize("pressure_mass", ["lumped", "consistent"])
+def test_p2_p1_volume_is_inf_sup_stable(pressure_mass):
     """beta_h on three nested cube meshes (h = 1/2, 1/3, 1/4) does not fall with h: the
-    finest is at least 0.9 of the coarsest (a locking pair, e.g. the corner volume on P1
-    elements, falls like h; VALIDATION.md carries the values at finer meshes)."""
-    betas = [inf_sup(n) for n in (2, 3, 4)]
+    finest is at least 0.9 of the coarsest, and all stay above 0.05 (a locking pair falls
+    like h; VALIDATION.md, "Quadratic tetrahedra: inf-sup", carries finer meshes)."""
+    betas = [inf_sup(n, pressure_mass) for n in (2, 3, 4)]
     assert min(betas) > 0.05
     assert betas[-1] >= 0.9 * betas[0]

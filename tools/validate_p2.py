@@ -13,6 +13,7 @@ taken out) and the reference the first mesh given (default P2, 3 mm, 2 elements 
 the walls). Contact off up to 4 kPa, on at 10 kPa. Section "Quadratic tetrahedra: finger".
 
     python tools/validate_p2.py cantilever
+    python tools/validate_p2.py infsup
     python tools/validate_p2.py finger --meshes 2:3:2 2:6:1 1:6:1 1:3:2 1:2:2
 """
 
@@ -30,6 +31,7 @@ import numpy as np
 from warpfinger.fem.contact import ContactPenalty
 from warpfinger.fem.model import build_model
 from warpfinger.fem.solvers.static import SolverStatic
+from warpfinger.geometry.gaps import gap_pairs
 from warpfinger.geometry.mesher import build_mesh
 from warpfinger.scene import load_scene
 from warpfinger.sensing.probes import make_probes
@@ -145,34 +147,44 @@ FINGER_TOL = 1e-6
 moves by under 1e-4 of itself between the two, measured on the 6 mm P2 finger)."""
 
 
-def finger(order: int, h_mm: float, layers: int, pressures, contact: bool, log,
+def finger(order: int, h_mm: float, layers: int, off_kpa, on_kpa, log,
            mass: str = "consistent") -> dict:
-    """Tip motion u(p) = tip(p) - tip(0) [mm] of the finger, quasi-static."""
+    """Tip motion u(p) = tip(p) - tip(0) [mm] of the finger, quasi-static: contact off
+    through ``off_kpa``, then contact on from there through ``on_kpa``. The switch is
+    exact while no facing walls are within the contact thickness (the smallest gap
+    opening there is recorded)."""
     scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
-                                   f"mesh.order={order}", f"contact.enabled={str(contact).lower()}",
+                                   f"mesh.order={order}",
                                    f'solver.pressure_mass="{mass}"', 'solver.kind="implicit"'])
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)
-    solver = SolverStatic(model, scene.solver,
-                          contact=ContactPenalty.from_config(model, scene.contact))
     probes = make_probes(scene, mesh)
+    pairs = gap_pairs(scene.geometry, mesh.points)
     state = model.state()
-    previous, tip0, out = None, None, {}
+    previous, tip0, out, its = None, None, {}, {}
     start = time.perf_counter()
-    for p in [0.0, *pressures]:
-        control = model.control()
-        control.set_pressure(p * 1e3)
-        res = solver.solve(state, control, tol=FINGER_TOL, previous=previous)
-        previous = control
-        tip = probes.read(state.positions())[0]
-        tip0 = tip if tip0 is None else tip0
-        out[p] = ((tip - tip0) * 1e3).tolist()
-        log(f"  P{order} {mass} {h_mm} mm x{layers} contact {contact}: {p:5.1f} kPa  u = "
-            f"{np.round(out[p], 3)} mm  ({res.iterations} its, "
-            f"{time.perf_counter() - start:.0f} s)")
-    return {"order": order, "h_mm": h_mm, "layers": layers, "contact": contact,
-            "nodes": model.node_count, "tets": model.tet_count, "u_mm": out,
-            "wall_s": time.perf_counter() - start}
+    solver = SolverStatic(model, scene.solver)
+    gap_at_switch = None
+    for contact, pressures in ((False, [0.0, *off_kpa]), (True, on_kpa)):
+        if contact:
+            gap_at_switch = float(pairs.openings(state.positions()).min() * 1e3)
+            solver = SolverStatic(model, scene.solver,
+                                  contact=ContactPenalty.from_config(model, scene.contact))
+        for p in pressures:
+            control = model.control()
+            control.set_pressure(p * 1e3)
+            res = solver.solve(state, control, tol=FINGER_TOL, previous=previous)
+            previous = control
+            tip = probes.read(state.positions())[0]
+            tip0 = tip if tip0 is None else tip0
+            out[f"{p:g}"] = ((tip - tip0) * 1e3).tolist()
+            its[f"{p:g}"] = res.iterations
+            log(f"  P{order} {mass} {h_mm} mm x{layers} contact {contact}: {p:5.1f} kPa  u = "
+                f"{np.round(out[f'{p:g}'], 3)} mm  ({res.iterations} its, "
+                f"{time.perf_counter() - start:.0f} s)")
+    return {"order": order, "h_mm": h_mm, "layers": layers, "nodes": model.node_count,
+            "tets": model.tet_count, "u_mm": out, "iterations": its,
+            "gap_at_switch_mm": gap_at_switch, "wall_s": time.perf_counter() - start}
 
 
 def run_finger(args) -> int:
@@ -184,43 +196,68 @@ def run_finger(args) -> int:
 
     for spec in args.meshes:
         order, h, layers, *mass = spec.split(":")
-        for contact, pressures in ((False, args.off_kpa), (True, args.on_kpa)):
-            key = f"{spec}:{int(contact)}"
-            if key in done:
-                continue
-            done[key] = finger(int(order), float(h), int(layers), pressures, contact, log,
-                               *mass)
+        if spec not in done:
+            done[spec] = finger(int(order), float(h), int(layers), args.off_kpa, args.on_kpa,
+                                log, *mass)
             cache.write_text(json.dumps(done))   # finished meshes survive an interrupt
     ref_spec = args.meshes[0]
+    r_order, r_h, r_layers, *_ = ref_spec.split(":")
     lines = [f"Command: `python tools/validate_p2.py finger --meshes {' '.join(args.meshes)}` "
              f"({_machine()}). Quasi-static (Newton, tolerance 1e-6), the default finger "
              "geometry; u(p) = tip(p) - tip(0), the motion pressure makes after the gravity "
              "settle. P2: consistent pressure mass unless marked lumped. Error = |u - u_ref| / "
-             "|u_ref| against the reference "
-             f"P{ref_spec.split(':')[0]} at {ref_spec.split(':')[1]} mm with "
-             f"{ref_spec.split(':')[2]} elements through the walls (first row). Contact off "
-             f"at {', '.join(f'{p:g}' for p in args.off_kpa)} kPa, on at "
-             f"{', '.join(f'{p:g}' for p in args.on_kpa)} kPa.", ""]
-    cols = [(False, p) for p in args.off_kpa] + [(True, p) for p in args.on_kpa]
+             f"|u_ref| against the reference P{r_order} at {r_h} mm with {r_layers} elements "
+             "through the walls (first row). Contact off up to "
+             f"{args.off_kpa[-1]:g} kPa, then on (from that state) through "
+             f"{', '.join(f'{p:g}' for p in args.on_kpa)} kPa; 'gap' is the smallest "
+             "opening of the facing chamber walls at the switch (contact acts below 0.2 mm).",
+             ""]
+    cols = list(args.report_kpa)
     lines.append("| element | grid [mm] | layers | nodes | " + " | ".join(
-        f"{p:g} kPa{' contact' if c else ''}: |u| [mm] (error)" for c, p in cols)
-        + " | wall [s] |")
-    lines.append("|---|---|---|---|" + "---|" * len(cols) + "---|")
+        f"{p:g} kPa{' contact' if p > args.off_kpa[-1] else ''}: |u| [mm] (error)"
+        for p in cols) + " | gap [mm] | Newton its | wall [s] |")
+    lines.append("|---|---|---|---|" + "---|" * len(cols) + "---|---|---|")
     for spec in args.meshes:
         order, h, layers, *mass = spec.split(":")
-        cells, wall = [], 0.0
-        for c, p in cols:
-            r, ref = done[f"{spec}:{int(c)}"], done[f"{ref_spec}:{int(c)}"]
-            u, ur = np.array(r["u_mm"][str(p)] if str(p) in r["u_mm"] else r["u_mm"][p]), \
-                np.array(ref["u_mm"][str(p)] if str(p) in ref["u_mm"] else ref["u_mm"][p])
+        r, ref = done[spec], done[ref_spec]
+        cells = []
+        for p in cols:
+            u, ur = np.array(r["u_mm"][f"{p:g}"]), np.array(ref["u_mm"][f"{p:g}"])
             err = np.linalg.norm(u - ur) / np.linalg.norm(ur)
             cells.append(f"{np.linalg.norm(u):.3f} ({100 * err:.2f} %)")
-        for c in (False, True):
-            wall += done[f"{spec}:{int(c)}"]["wall_s"]
         label = f"P{order}" + (f" {mass[0]}" if mass and order == "2" else "")
-        lines.append(f"| {label} | {h} | {layers} | {done[f'{spec}:0']['nodes']:,} | "
-                     + " | ".join(cells) + f" | {wall:.0f} |")
+        lines.append(f"| {label} | {h} | {layers} | {r['nodes']:,} | " + " | ".join(cells)
+                     + f" | {r['gap_at_switch_mm']:.2f} | {sum(r['iterations'].values())} "
+                     f"| {r['wall_s']:.0f} |")
     write_section("Quadratic tetrahedra: finger", "\n".join(lines) + "\n")
+    return 0
+
+
+def run_infsup(args) -> int:
+    from warpfinger.fem.terms.volumetric_corner import inf_sup_constant
+    from warpfinger.geometry.boxes import BoxSolid
+    from warpfinger.geometry.mesh import elevate
+    from warpfinger.geometry.mesher import mesh_solid
+
+    scene = load_scene("cantilever", ["geometry.length_mm=20", "clamp.length_mm=1"])
+    rows = []
+    for n in args.n:
+        solid = BoxSolid(extent=((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)), voids=(),
+                         breaks=tuple(np.array([0.0, 1.0]) for _ in range(3)), chamber_count=0)
+        model = build_model(scene, elevate(mesh_solid(solid, max_size=1.0 / n, min_layers=n)))
+        rows.append((n, model.node_count, *(inf_sup_constant(model, m)
+                                            for m in ("lumped", "consistent"))))
+        print(f"  n {n}: {rows[-1]}", file=sys.stderr, flush=True)
+    lines = [f"Command: `python tools/validate_p2.py infsup` ({_machine()}). The discrete "
+             "inf-sup constant beta_h of P2 displacements with the corner-node (P1) volume "
+             "field on the unit cube, n x n x n cells of six tets, every boundary node held "
+             "(`warpfinger/fem/terms/volumetric_corner.py`, `inf_sup_constant`): the square "
+             "root of the smallest non-zero eigenvalue of B A^-1 B^T q = beta^2 M q. A "
+             "stable pair keeps it away from 0 as h falls.", "",
+             "| n (h = 1/n) | nodes | beta_h, lumped M | beta_h, consistent M |",
+             "|---|---|---|---|"]
+    lines += [f"| {n} | {nodes:,} | {a:.4f} | {b:.4f} |" for n, nodes, a, b in rows]
+    write_section("Quadratic tetrahedra: inf-sup", "\n".join(lines) + "\n")
     return 0
 
 
@@ -234,11 +271,15 @@ def main(argv=None) -> int:
                    help="order:grid_mm:layers[:lumped|consistent] (P2's pressure mass, default "
                         "consistent), the reference first")
     f.add_argument("--off-kpa", type=float, nargs="+", default=[2.0, 4.0])
-    f.add_argument("--on-kpa", type=float, nargs="+", default=[2.0, 4.0, 6.0, 8.0, 10.0])
+    f.add_argument("--on-kpa", type=float, nargs="+", default=[6.0, 8.0, 9.0, 10.0])
+    f.add_argument("--report-kpa", type=float, nargs="+", default=[2.0, 4.0, 10.0])
     f.add_argument("--cache", default="validate_p2_finger.json",
                    help="finished meshes are kept here and not rerun")
+    i = sub.add_parser("infsup")
+    i.add_argument("--n", type=int, nargs="+", default=[2, 3, 4, 6])
     args = ap.parse_args(argv)
-    return run_cantilever(args) if args.what == "cantilever" else run_finger(args)
+    return {"cantilever": run_cantilever, "finger": run_finger,
+            "infsup": run_infsup}[args.what](args)
 
 
 if __name__ == "__main__":

@@ -142,3 +142,33 @@ class VolumetricCorner(EnergyTerm):
         blocks, B, w = self.hessian_parts(x)
         blocks.low_rank = (B, w if self.mass is None else self.augmented_block())
         return blocks
+
+
+def inf_sup_constant(model, pressure_mass: str = "lumped") -> float:
+    """The discrete inf-sup constant beta_h of the pair (the model's displacements, the
+    corner-node volume field), all boundary nodes held: the square root of the smallest
+    non-zero eigenvalue of B A^-1 B^T q = beta^2 M q, A the vector Laplacian, B = dv/dx
+    at rest (int L_a div N_b), M the pressure mass (lumped diag V_a or consistent). The
+    held boundary leaves the constant pressure in the kernel, so the first eigenvalue is
+    0. A stable pair keeps beta_h away from 0 as h falls (Brezzi-Fortin); dense in the
+    corner count (a verification on small meshes)."""
+    import scipy.linalg
+
+    from warpfinger.fem.assembly import Assembler
+    from warpfinger.fem.terms.base import HessianBlocks
+
+    qp = QuadraturePoints.from_model(model)
+    G, w = qp.gradients, qp.weights
+    lap = np.einsum("eq,eqaj,eqbj->eab", w, G, G)
+    k = G.shape[2]
+    blocks = np.einsum("eab,ij->eaibj", lap, np.eye(3)).reshape(len(w), 3 * k, 3 * k)
+    A, _ = Assembler(model.node_count).assemble([HessianBlocks(conn=qp.cells, blocks=blocks)])
+    vol = VolumetricCorner(model.element, qp, 1.0, pressure_mass)
+    _, B, _ = vol.hessian_parts(model.rest_positions_np)
+    free = np.ones(3 * model.node_count, bool)
+    free[(3 * np.unique(model.mesh.surface_faces)[:, None] + np.arange(3)).ravel()] = False
+    Af, Bf = A.tocsc()[free][:, free], B.tocsr()[:, free]
+    S = Bf @ spla.splu(Af).solve(Bf.T.toarray())
+    M = (np.diag(vol.rest_volume) if vol.mass is None else vol.mass.toarray())
+    lam = np.sort(scipy.linalg.eigh(0.5 * (S + S.T), M, eigvals_only=True))
+    return float(np.sqrt(max(lam[1], 0.0)))
