@@ -232,3 +232,41 @@ def test_p2_p1_volume_is_inf_sup_stable(pressure_mass):
     betas = [inf_sup(n, pressure_mass) for n in (2, 3, 4)]
     assert min(betas) > 0.05
     assert betas[-1] >= 0.9 * betas[0]
+
+
+# --- scene rules --------------------------------------------------------------------------
+
+@pytest.mark.parametrize("sets,fragment", [
+    (["mesh.order=2", 'solver.kind="xpbd"'], "[mesh] order = 2: is not available with"),
+    (['solver.pressure_mass="consistent"', 'solver.kind="explicit"'],
+     "[solver] pressure_mass = 'consistent': is not available"),
+    (["mesh.order=3"], "[mesh] order = 3: must be one of"),
+])
+def test_unsupported_combinations_stop_with_one_line(tmp_path, sets, fragment):
+    """A P2 XPBD run, a consistent pressure mass with the explicit step and an unknown
+    order each exit 2 with one line naming the key, before any output."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "warpfinger", "simulate", "pneunet", "--max-size-mm", "8",
+            "--out", str(out)]
+    for s in sets:
+        args += ["--set", s]
+    result = subprocess.run(args, capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    assert fragment in result.stderr, result.stderr
+    assert result.stderr.strip().count("\n") == 0
+    assert not out.exists()
+
+
+def test_consistent_pressure_mass_is_the_newton_default_and_lumped_the_explicit():
+    """``auto``: the Newton solvers take the consistent mass, the explicit one lumped."""
+    import types
+
+    from warpfinger.fem.solvers.static import pressure_mass_scheme
+
+    assert pressure_mass_scheme(types.SimpleNamespace(kind="implicit")) == "consistent"
+    assert pressure_mass_scheme(types.SimpleNamespace(kind="explicit")) == "lumped"
+    assert pressure_mass_scheme(types.SimpleNamespace(
+        kind="explicit", pressure_mass="consistent")) == "consistent"
