@@ -412,6 +412,34 @@ def test_check_reports_an_element_inverted_at_a_quadrature_point():
     assert f"element {err.element} inverted (J = {J:.4g})" in str(err)
 
 
+def test_check_reports_an_element_inverted_through_a_sub_tet():
+    """An edge node moved just across the plane of the other three nodes of the sub-tet
+    (m01, 1, m12, m13) (SUB_TETS[1]): that sub-tet is inside out while det F stays positive
+    at every quadrature point of every element around the node and every corner tet keeps
+    its rest volume, so only the sub-tet test sees it; the check names the element
+    (sub-tet index // 8)."""
+    from warpfinger.fem.elements.p2 import SUB_TETS
+
+    _, mesh, model, solver = setup("cantilever", CANTILEVER)
+    e = 300
+    x = model.rest_positions_np.copy()
+    a, b, c, d = mesh.tets[e, SUB_TETS[1]]
+    n = np.cross(x[c] - x[b], x[d] - x[b])
+    h = np.dot(x[a] - x[b], n) / np.linalg.norm(n)          # signed height of m01
+    x[a] -= 1.05 * h * n / np.linalg.norm(n)                 # to -h/20 across the plane
+    sub = x[mesh.tets[e, SUB_TETS[1]]]
+    assert np.linalg.det(np.stack([sub[1] - sub[0], sub[2] - sub[0], sub[3] - sub[0]])) < 0
+    around = np.flatnonzero((mesh.tets == a).any(axis=1))
+    J = np.linalg.det(np.einsum("kai,kqaj->kqij", x[mesh.tets[around]],
+                                model.qp_gradients_np[around]))
+    assert J.min() > 0
+    state = model.state()
+    state.set_positions(x)
+    with pytest.raises(SimulationError) as info:
+        solver.check(state, step=1, time=1e-5)
+    assert info.value.element is not None and info.value.element <= e
+
+
 def test_p2_refuses_the_linear_only_schemes():
     _, _, model, _ = setup("cantilever", CANTILEVER)
     with pytest.raises(ValueError, match="linear tets only"):

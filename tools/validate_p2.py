@@ -230,6 +230,12 @@ def run_finger(args) -> int:
                      + f" | {r['gap_at_switch_mm']:.2f} | {sum(r['iterations'].values())} "
                      f"| {r['wall_s']:.0f} |")
     write_section("Quadratic tetrahedra: finger", "\n".join(lines) + "\n")
+    if args.fixture:
+        ref = done[ref_spec]
+        Path(args.fixture).write_text(json.dumps({
+            "reference": ref_spec, "command": "python tools/validate_p2.py finger",
+            "off_kpa": args.off_kpa, "on_kpa": args.on_kpa, "tolerance": FINGER_TOL,
+            "nodes": ref["nodes"], "u_mm": ref["u_mm"]}, indent=1) + "\n")
     return 0
 
 
@@ -273,6 +279,10 @@ def main(argv=None) -> int:
     f.add_argument("--off-kpa", type=float, nargs="+", default=[2.0, 4.0])
     f.add_argument("--on-kpa", type=float, nargs="+", default=[6.0, 8.0, 9.0, 10.0])
     f.add_argument("--report-kpa", type=float, nargs="+", default=[2.0, 4.0, 10.0])
+    f.add_argument("--fixture", default=str(Path(__file__).resolve().parents[1] / "tests"
+                                            / "fixtures" / "p2_finger_reference.json"),
+                   help="where the reference's tip motions go for tests/test_p2_finger.py "
+                        "('' for nowhere)")
     f.add_argument("--cache", default="validate_p2_finger.json",
                    help="finished meshes are kept here and not rerun")
     i = sub.add_parser("infsup")

@@ -300,6 +300,9 @@ class Solver:
     def check(self, state: State, step: int, time: float) -> None:
         """Raise :class:`SimulationError` on an inverted tet, a non-finite or runaway node.
 
+        A quadratic element is inverted when one of its eight linear sub-tets is, or det F
+        at one of its quadrature points is not positive.
+
         Args:
             state: The state to check.
             step, time: Where the run is, for the message [s].
@@ -309,13 +312,25 @@ class Solver:
         wp.launch(fem.check_nodes_kernel, dim=m.node_count,
                   inputs=[state.particle_q, state.particle_qd, self.max_speed],
                   outputs=[self._bad], device=m.device)
-        wp.launch(fem.check_tets_kernel, dim=m.tet_count,
-                  inputs=[state.particle_q, m.tet_indices], outputs=[self._bad], device=m.device)
-        if m.element.order == 2:  # also J <= 0 at a quadrature point (curved elements)
+        if m.element.order == 1:
+            wp.launch(fem.check_tets_kernel, dim=m.tet_count,
+                      inputs=[state.particle_q, m.tet_indices], outputs=[self._bad],
+                      device=m.device)
+        else:  # the eight linear sub-tets, and J <= 0 at a quadrature point
+            if getattr(self, "_sub_tets", None) is None:
+                self._sub_tets = wp.array(m.element.sub_tets(m.mesh.tets).astype(np.int32),
+                                          dtype=wp.int32, device=m.device)
+                self._bad_sub = wp.zeros(1, dtype=wp.int32, device=m.device)
+            self._bad_sub.fill_(8 * m.tet_count)
+            wp.launch(fem.check_tets_kernel, dim=8 * m.tet_count,
+                      inputs=[state.particle_q, self._sub_tets], outputs=[self._bad_sub],
+                      device=m.device)
             wp.launch(fem_p2.p2_check_kernel, dim=m.tet_count,
                       inputs=[state.particle_q, state.particle_q_lo, m.tet_indices,
                               m.qp_gradients], outputs=[self._bad], device=m.device)
         bad_tet, bad_node, fast_node = (int(v) for v in self._bad.numpy())
+        if m.element.order == 2:
+            bad_tet = min(bad_tet, int(self._bad_sub.numpy()[0]) // 8)
         where = f"step {step}, t = {time:.6g} s"
         if bad_node < m.node_count:
             suspect, before = self._last_good_report()
