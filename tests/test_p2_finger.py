@@ -14,7 +14,6 @@ import json
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from warpfinger.fem.model import build_model
 from warpfinger.fem.solvers.static import SolverStatic

@@ -16,7 +16,7 @@ import warp as wp
 
 from warpfinger.fem import reference_numpy as rn
 from warpfinger.fem.elements import ElementFamily
-from warpfinger.fem.terms.base import EnergyTerm, HessianBlocks, Loads
+from warpfinger.fem.terms.base import EnergyTerm, HessianBlocks
 from warpfinger.fem.terms.kernels_host import TetKernelInputs, tet_hessian
 from warpfinger.kernels import hessian as kh
 
