@@ -166,6 +166,8 @@ def finger(order: int, h_mm: float, layers: int, off_kpa, on_kpa, log,
     solver = SolverStatic(model, scene.solver)
     gap_at_switch = None
     for contact, pressures in ((False, [0.0, *off_kpa]), (True, on_kpa)):
+        if contact and not pressures:
+            break
         if contact:
             gap_at_switch = float(pairs.openings(state.positions()).min() * 1e3)
             solver = SolverStatic(model, scene.solver,
@@ -185,6 +187,11 @@ def finger(order: int, h_mm: float, layers: int, off_kpa, on_kpa, log,
     return {"order": order, "h_mm": h_mm, "layers": layers, "nodes": model.node_count,
             "tets": model.tet_count, "u_mm": out, "iterations": its,
             "gap_at_switch_mm": gap_at_switch, "wall_s": time.perf_counter() - start}
+
+
+def _gap(r) -> str:
+    g = r.get("gap_at_switch_mm")
+    return "-" if g is None else f"{g:.2f}"
 
 
 def run_finger(args) -> int:
@@ -208,10 +215,10 @@ def run_finger(args) -> int:
              "settle. P2: consistent pressure mass unless marked lumped. Error = |u - u_ref| / "
              f"|u_ref| against the reference P{r_order} at {r_h} mm with {r_layers} elements "
              "through the walls (first row). Contact off up to "
-             f"{args.off_kpa[-1]:g} kPa, then on (from that state) through "
-             f"{', '.join(f'{p:g}' for p in args.on_kpa)} kPa; 'gap' is the smallest "
-             "opening of the facing chamber walls at the switch (contact acts below 0.2 mm).",
-             ""]
+             f"{args.off_kpa[-1]:g} kPa, then on (from that state) through the higher "
+             "pressures where a row has them; 'gap' is the smallest opening of the facing "
+             "chamber walls at the switch (contact acts below 0.2 mm). A value without an "
+             "error has no reference value at that pressure.", ""]
     cols = list(args.report_kpa)
     lines.append("| element | grid [mm] | layers | nodes | " + " | ".join(
         f"{p:g} kPa{' contact' if p > args.off_kpa[-1] else ''}: |u| [mm] (error)"
@@ -222,12 +229,19 @@ def run_finger(args) -> int:
         r, ref = done[spec], done[ref_spec]
         cells = []
         for p in cols:
-            u, ur = np.array(r["u_mm"][f"{p:g}"]), np.array(ref["u_mm"][f"{p:g}"])
+            if f"{p:g}" not in r["u_mm"]:
+                cells.append("-")
+                continue
+            u = np.array(r["u_mm"][f"{p:g}"])
+            if f"{p:g}" not in ref["u_mm"]:
+                cells.append(f"{np.linalg.norm(u):.3f}")
+                continue
+            ur = np.array(ref["u_mm"][f"{p:g}"])
             err = np.linalg.norm(u - ur) / np.linalg.norm(ur)
             cells.append(f"{np.linalg.norm(u):.3f} ({100 * err:.2f} %)")
         label = f"P{order}" + (f" {mass[0]}" if mass and order == "2" else "")
         lines.append(f"| {label} | {h} | {layers} | {r['nodes']:,} | " + " | ".join(cells)
-                     + f" | {r['gap_at_switch_mm']:.2f} | {sum(r['iterations'].values())} "
+                     + f" | {_gap(r)} | {sum(r['iterations'].values())} "
                      f"| {r['wall_s']:.0f} |")
     write_section("Quadratic tetrahedra: finger", "\n".join(lines) + "\n")
     if args.fixture:
@@ -277,7 +291,8 @@ def main(argv=None) -> int:
                    help="order:grid_mm:layers[:lumped|consistent] (P2's pressure mass, default "
                         "consistent), the reference first")
     f.add_argument("--off-kpa", type=float, nargs="+", default=[2.0, 4.0])
-    f.add_argument("--on-kpa", type=float, nargs="+", default=[6.0, 8.0, 9.0, 10.0])
+    f.add_argument("--on-kpa", type=float, nargs="*", default=[6.0, 8.0, 9.0, 10.0],
+                   help="contact-on pressures after the contact-off ones (none: stop there)")
     f.add_argument("--report-kpa", type=float, nargs="+", default=[2.0, 4.0, 10.0])
     f.add_argument("--fixture", default=str(Path(__file__).resolve().parents[1] / "tests"
                                             / "fixtures" / "p2_finger_reference.json"),
