@@ -131,8 +131,9 @@ LOADS = Loads(pressure=np.array([4.0e3]), point_force=np.array([0.01, -0.02, 0.0
 
 def test_p1_family_and_registry():
     assert ELEMENT_FAMILIES[1] is TetP1 and element_family(1) is TetP1
+    assert element_family(2).nodes_per_element == 10
     with pytest.raises(ValueError, match="known orders"):
-        element_family(2)
+        element_family(3)
     rng = np.random.default_rng(0)
     xi = rng.uniform(0, 0.3, (5, 3))
     N = TetP1.shape(xi)
