@@ -26,9 +26,9 @@ from warpfinger.sensing.probes import make_probes
 FIXTURE = Path(__file__).parent / "fixtures" / "p2_finger_reference.json"
 
 
-def tip_motions(order: int, pressures, tol: float) -> dict:
-    """u(p) [mm] of the 6 mm, one-layer finger, quasi-static from the gravity settle."""
-    scene = load_scene("pneunet", ["mesh.max_size_mm=6", "mesh.min_layers=1",
+def tip_motions(order: int, pressures, tol: float, grid_mm: float = 6.0) -> dict:
+    """u(p) [mm] of the one-layer finger, quasi-static from the gravity settle."""
+    scene = load_scene("pneunet", [f"mesh.max_size_mm={grid_mm}", "mesh.min_layers=1",
                                    f"mesh.order={order}", 'solver.kind="implicit"',
                                    "contact.enabled=false"])
     mesh = build_mesh(scene)
@@ -57,3 +57,15 @@ def test_quadratic_elements_halve_the_quick_mesh_error_at_least():
         e2 = np.linalg.norm(p2[p] - u_ref) / np.linalg.norm(u_ref)
         # err(P2) <= err(P1) / 2 (the Newton tolerance moves either tip by ~1e-4 of itself).
         assert e2 <= 0.5 * e1, (p, e1, e2)
+
+
+def test_quadratic_3_mm_one_layer_meets_the_two_percent_bar():
+    """P2 at 3 mm with one element through the walls (24,624 nodes, a third of the
+    reference's): within 2 % of the reference at 2 and 4 kPa, contact off (the accuracy
+    bar of the study's configuration; measured 1.6 %, VALIDATION.md)."""
+    ref = json.loads(FIXTURE.read_text())
+    u = tip_motions(2, ref["off_kpa"], ref["tolerance"], grid_mm=3.0)
+    for p in ref["off_kpa"]:
+        u_ref = np.array(ref["u_mm"][f"{p:g}"])
+        # |u - u_ref| / |u_ref| <= 2 %.
+        assert np.linalg.norm(u[p] - u_ref) <= 0.02 * np.linalg.norm(u_ref), (p, u[p], u_ref)
