@@ -98,7 +98,7 @@ def richardson(h, d) -> tuple[float, float]:
 
 
 FAMILIES = (("P2", 2, "consistent", (2, 3, 4)), ("P2 lumped", 2, "lumped", (2, 3, 4)),
-            ("P1", 1, "lumped", (4, 6, 8)))
+            ("P1", 1, "lumped", (6, 9, 12)))
 """(label, order, pressure mass, elements through the height) of the cantilever table."""
 
 
