@@ -25,7 +25,7 @@ from export_fixtures import stretch_gradient
 from warpfinger.errors import WarpfingerError
 from warpfinger.fem.elements.p2 import EDGES, SUB_TETS, TetP2
 from warpfinger.geometry.mesh import TetMesh, boundary_faces, elevate, orient_tets, tet_volumes
-from warpfinger.geometry.mesher import _KUHN
+from tests.test_contact import grid_block
 
 wp.init()
 RNG_SEED = 20251220
@@ -36,15 +36,8 @@ H = 1.0e-3   # grid cell [m]
 
 def grid_mesh(cells=(4, 3, 2), h=H, origin=(0.0, 0.0, 0.0)) -> TetMesh:
     """A Kuhn-subdivided box of ``cells`` cubes of edge h [m], bottom (z = 0) clamped."""
-    axes = [np.linspace(o, o + n * h, n + 1) for o, n in zip(origin, cells)]
-    X, Y, Z = np.meshgrid(*axes, indexing="ij")
-    points = np.column_stack([X.ravel(), Y.ravel(), Z.ravel()])
-    shape = [n + 1 for n in cells]
-    cell = np.argwhere(np.ones(cells, dtype=bool))
-    offsets = np.array([[c & 1, (c >> 1) & 1, (c >> 2) & 1] for c in range(8)])
-    corner = cell[:, None, :] + offsets[None]
-    ids = (corner[..., 0] * shape[1] + corner[..., 1]) * shape[2] + corner[..., 2]
-    tets = orient_tets(points, ids[:, _KUHN].reshape(-1, 4))
+    points, ids = grid_block(origin, cells, h)
+    tets = orient_tets(points, ids)
     bottom = np.flatnonzero(points[:, 2] < origin[2] + 1e-12).astype(np.int32)
     return TetMesh(points=points, tets=tets, surface_faces=boundary_faces(tets),
                    pressure_faces=np.zeros((0, 3), np.int32),
