@@ -130,3 +130,58 @@ def test_relative_path_from_scene_folder(pneunet_tables, gmsh_files, tmp_path):
     from warpfinger.scene import load_scene
 
     assert load_scene(scene_file).geometry.file == tmp_path / "finger.msh"
+
+
+@pytest.fixture(scope="module")
+def gmsh_tetra10(tmp_path_factory):
+    """The box with its cavity meshed by gmsh with second-order (10-node) tets."""
+    folder = tmp_path_factory.mktemp("gmsh10")
+    gmsh.initialize(["-nopopup"])
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.model.add("box_with_cavity_10")
+        outer = gmsh.model.occ.addBox(0, 0, 0, 40, 10, 10)
+        inner = gmsh.model.occ.addBox(10, 3, 3, 20, 4, 4)
+        gmsh.model.occ.cut([(3, outer)], [(3, inner)])
+        gmsh.model.occ.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeMax", 4.0)
+        gmsh.model.mesh.generate(3)
+        gmsh.model.mesh.setOrder(2)
+        msh = folder / "box_cavity_10.msh"
+        gmsh.write(str(msh))
+    finally:
+        gmsh.finalize()
+    return msh
+
+
+def test_gmsh_tetra10_is_read_with_its_edge_nodes(pneunet_tables, gmsh_tetra10, tmp_path):
+    """A gmsh tetra10 file (its own node order; meshio gives VTK's): with [mesh] order = 2
+    the quadratic mesh has exactly the file's nodes (the edge nodes rebuilt from the
+    corners land on the file's, all faces being planar), and order 1 reads its corners.
+    An edge node moved off its edge is refused with one clear error."""
+    import meshio
+
+    m = meshio.read(str(gmsh_tetra10))
+    quad = m.cells_dict["tetra10"]
+    used = np.unique(quad)
+    pneunet_tables["mesh"] = {**pneunet_tables.get("mesh", {}), "order": 2}
+    mesh = build_mesh(import_scene(pneunet_tables, gmsh_tetra10))
+    assert mesh.order == 2 and mesh.tet_count == len(quad)
+    assert mesh.node_count == len(used)
+    ours = np.unique(np.round(mesh.points * 1e3, 9), axis=0)
+    theirs = np.unique(np.round(m.points[used], 9), axis=0)
+    assert np.array_equal(ours, theirs)
+    # Volumes are those of the corner tets (straight-sided): V = outer - cavity.
+    assert mesh.tet_volumes().sum() * 1e9 == pytest.approx(OUTER - CAVITY, rel=1e-9)
+    pneunet_tables["mesh"]["order"] = 1
+    lin = build_mesh(import_scene(pneunet_tables, gmsh_tetra10))
+    assert lin.order == 1 and lin.node_count == len(np.unique(quad[:, :4]))
+    # An edge node pushed off its edge by a tenth of the element: curved, refused.
+    pts = m.points.copy()
+    edge_node = quad[0, 4]
+    pts[edge_node] += 0.1 * (pts[quad[0, 1]] - pts[quad[0, 0]])[[1, 2, 0]]
+    bad = tmp_path / "curved.vtu"
+    meshio.write(str(bad), meshio.Mesh(pts, [("tetra10", quad)]))
+    pneunet_tables["mesh"]["order"] = 2
+    with pytest.raises(MeshError, match="curved quadratic tets are not supported"):
+        build_mesh(import_scene(pneunet_tables, bad))
