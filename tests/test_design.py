@@ -244,3 +244,29 @@ def test_workers_of_another_source_are_refused():
     with pytest.raises(DesignError, match="worker tcp://b:2 runs other warpfinger source"):
         check_versions(client)
     assert client.closed
+
+
+def test_scratch_of_a_killed_worker_is_swept_and_a_live_one_kept(tmp_path):
+    """A worker killed mid-design leaves its TemporaryDirectory; the next design on that
+    host removes the folders whose process is gone and keeps those of live processes."""
+    import subprocess
+    import sys
+
+    from warpfinger.study.design import SCRATCH_PREFIX, sweep_stale_scratch
+
+    gone = subprocess.Popen([sys.executable, "-c", "pass"])
+    gone.wait()
+    live = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        dead_dir = tmp_path / f"{SCRATCH_PREFIX}{gone.pid}-abc"
+        live_dir = tmp_path / f"{SCRATCH_PREFIX}{live.pid}-def"
+        for d in (dead_dir, live_dir):
+            (d / "run").mkdir(parents=True)
+            (d / "run" / "case.npz").write_bytes(b"partial")
+        other = tmp_path / "unrelated"
+        other.mkdir()
+        assert sweep_stale_scratch(tmp_path) == [dead_dir]
+        assert not dead_dir.exists() and live_dir.exists() and other.exists()
+    finally:
+        live.kill()
+        live.wait()

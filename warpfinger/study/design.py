@@ -399,7 +399,9 @@ def run_design(task: dict) -> dict:
     _load_threaded_libraries()
     out = {"id": task["id"], "digest": task["digest"], "status": "ok", "message": "",
            "metrics": {}, "files": {}, "source_hash": source_hash()}
-    with threadpool_limits(1), tempfile.TemporaryDirectory(prefix="warpfinger-design-") as tmp:
+    sweep_stale_scratch()
+    with threadpool_limits(1), tempfile.TemporaryDirectory(
+            prefix=f"{SCRATCH_PREFIX}{os.getpid()}-") as tmp:
         try:
             built = _build(task)
         except WarpfingerError as exc:
@@ -414,6 +416,32 @@ def run_design(task: dict) -> dict:
                 out.update(status="failed", message=f"{type(exc).__name__}: {exc}")
     out["wall_s"] = time.perf_counter() - start
     return out
+
+
+SCRATCH_PREFIX = "warpfinger-design-"
+"""A design's scratch folder in the system temp directory: PREFIX<pid>-<random>."""
+
+
+def sweep_stale_scratch(root=None) -> list[Path]:
+    """Remove the scratch folders of design workers that are gone (killed mid-design: a
+    TemporaryDirectory is not removed by SIGKILL), leaving those of live processes.
+    Returns the folders removed. A recycled pid keeps its folder (the safe side)."""
+    import shutil
+    import tempfile
+
+    removed = []
+    for path in Path(root or tempfile.gettempdir()).glob(f"{SCRATCH_PREFIX}*-*"):
+        pid = path.name[len(SCRATCH_PREFIX):].split("-", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            shutil.rmtree(path, ignore_errors=True)
+            removed.append(path)
+        except PermissionError:   # alive, another user's
+            pass
+    return removed
 
 
 def _build(task: dict):
