@@ -15,8 +15,7 @@ import scipy.sparse as sp
 
 from warpfinger.fem.assembly import Assembler
 from warpfinger.fem.elements import TetP2
-from warpfinger.fem.elements.p2 import (SUB_TETS, TRIANGLE_RULE_DEGREE_4, corner_volumes,
-                                        triangle6_shape)
+from warpfinger.fem.elements.p2 import SUB_TETS, TRIANGLE_RULE_DEGREE_4, triangle6_shape
 from warpfinger.fem.model import build_model
 from warpfinger.fem.terms import Loads
 from warpfinger.fem.terms.pressure_curved import (FollowerPressureCurved, curved_area_vectors,
@@ -25,7 +24,7 @@ from warpfinger.fem.terms.quadrature import QuadraturePoints
 from warpfinger.fem.terms.volumetric_corner import VolumetricCorner, inf_sup_constant
 from warpfinger.fem.terms.yeoh_qp import YeohDeviatoricQP
 from warpfinger.geometry.boxes import BoxSolid
-from warpfinger.geometry.mesh import elevate
+from warpfinger.geometry.mesh import elevate, tet_volumes
 from warpfinger.geometry.mesher import build_mesh, mesh_solid
 from warpfinger.scene import load_scene
 
@@ -113,8 +112,8 @@ def test_sub_tets_are_positive_and_fill_the_element():
     """The eight sub-tets of a positively oriented element are positive and their volumes
     sum to the element's (each corner tet V/8, the octahedron V/2)."""
     mesh = _box_mesh(1)
-    v = corner_volumes(mesh.points, TetP2.sub_tets(mesh.tets)).reshape(-1, 8)
-    V = corner_volumes(mesh.points, mesh.tets)
+    v = tet_volumes(mesh.points, TetP2.sub_tets(mesh.tets)).reshape(-1, 8)
+    V = tet_volumes(mesh.points, mesh.tets)
     assert np.all(v > 0)
     assert np.allclose(v.sum(axis=1), V, rtol=1e-12)
     assert SUB_TETS.shape == (8, 4)

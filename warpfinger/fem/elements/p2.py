@@ -98,7 +98,9 @@ class TetP2(ElementFamily):
     @classmethod
     def lumped_mass(cls, points, cells, density):
         """HRZ lumping: corners rho V_e / 36, edge nodes 4 rho V_e / 27 (module docstring)."""
-        vol = corner_volumes(points, cells)
+        from warpfinger.geometry.mesh import tet_volumes
+
+        vol = tet_volumes(points, cells)
         share = np.concatenate([np.repeat(vol[:, None] / 36.0, 4, axis=1),
                                 np.repeat(4.0 * vol[:, None] / 27.0, 6, axis=1)], axis=1)
         return np.bincount(cells.ravel(), weights=(density * share).ravel(),
@@ -122,12 +124,6 @@ class TetP2(ElementFamily):
     def flat_triangles(faces6: np.ndarray) -> np.ndarray:
         """6-node triangles (F, 6) as flat ones (4 F, 3), face-major, same winding."""
         return np.asarray(faces6)[:, FACE_SUBTRIANGLES].reshape(-1, 3)
-
-
-def corner_volumes(points: np.ndarray, cells: np.ndarray) -> np.ndarray:
-    """Volumes [m^3] of the corner tetrahedra of ``cells`` (E, k >= 4), (E,)."""
-    p = np.asarray(points)[np.asarray(cells)[:, :4]]
-    return np.linalg.det(np.swapaxes(p[:, 1:] - p[:, :1], 1, 2)) / 6.0
 
 
 TRIANGLE_RULE_DEGREE_4 = (

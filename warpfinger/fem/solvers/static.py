@@ -68,6 +68,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from warpfinger.fem.assembly import Assembler, block_indices
+from warpfinger.fem.contact import linear_tet_volumes
 from warpfinger.fem.model import Model, State, Control
 from warpfinger.fem.reference_numpy import ReferenceModel, pressure_forces
 from warpfinger.fem.terms import Clamp, Loads, model_terms
@@ -229,6 +230,7 @@ class SolverStatic:
         self._node_stiffness = (vol.node_stiffness if vol is not None     # d^2 E / d v_a^2
                                 else ref.bulk / ref.node_rest_volume)
         self._coupling_inverse = None
+        self._sub_rest_volume = None  # quadratic elements: rest volumes of the sub-tets
         """C of the augmented system where the volume coupling is B^T C^-1 B with C not
         diagonal (the consistent pressure mass); None: C = diag(V_a / K)."""
         self._shape = (3 * n, 3 * n)
@@ -413,12 +415,10 @@ class SolverStatic:
         """(least current / rest volume over the linear tets, its element): the elements
         themselves, or for quadratic ones their eight linear sub-tets (element = sub // 8)."""
         if self.ref.tets.shape[1] == 10:
-            sub = self.family.sub_tets(self.ref.tets)
-            xs, Xs = x[sub], self.model.rest_positions_np[sub]
-            es, Es = xs[:, 1:] - xs[:, :1], Xs[:, 1:] - Xs[:, :1]
-            v = np.einsum("ij,ij->i", es[:, 0], np.cross(es[:, 1], es[:, 2]))
-            V = np.einsum("ij,ij->i", Es[:, 0], np.cross(Es[:, 1], Es[:, 2]))
-            ratio = v / V
+            if self._sub_rest_volume is None:
+                self._sub_rest_volume = linear_tet_volumes(self.model.rest_positions_np,
+                                                           self.ref.tets)
+            ratio = (linear_tet_volumes(x, self.ref.tets) / self._sub_rest_volume).ravel()
             k = int(np.argmin(ratio))
             return float(ratio[k]), k // 8
         xt = x[self.ref.tets]

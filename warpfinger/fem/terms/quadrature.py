@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from warpfinger.fem.reference_numpy import _cofactor as cofactor  # noqa: F401 (re-exported)
 from warpfinger.kernels import hessian as kh
 
 EPS = np.zeros((3, 3, 3))
@@ -85,12 +86,6 @@ class QuadraturePoints:
 def det_second_derivative(F: np.ndarray) -> np.ndarray:
     """d2 det F / dF_ij dF_kl = eps_ikm eps_jln F_mn, (..., 3, 3, 3, 3)."""
     return np.einsum("ikm,jln,...mn->...ijkl", EPS, EPS, F, optimize=True)
-
-
-def cofactor(F: np.ndarray) -> np.ndarray:
-    """cof F = J F^-T (..., 3, 3), column by column (f1 x f2, f2 x f0, f0 x f1)."""
-    f0, f1, f2 = F[..., :, 0], F[..., :, 1], F[..., :, 2]
-    return np.stack([np.cross(f1, f2), np.cross(f2, f0), np.cross(f0, f1)], axis=-1)
 
 
 def yeoh_dev_tangent(F: np.ndarray, weights: np.ndarray, c10, c20, c30) -> np.ndarray:
