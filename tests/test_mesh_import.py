@@ -15,23 +15,30 @@ OUTER = 40.0 * 10.0 * 10.0
 CAVITY = 20.0 * 4.0 * 4.0
 
 
-@pytest.fixture(scope="module")
-def gmsh_files(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("gmsh")
+def gmsh_box(path, size: float, order: int = 1):
+    """Mesh the box with its cavity by gmsh (element ``order``) into ``path`` (.msh)."""
     gmsh.initialize(["-nopopup"])
     try:
         gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("box_with_cavity")
+        gmsh.model.add(path.stem)
         outer = gmsh.model.occ.addBox(0, 0, 0, 40, 10, 10)
         inner = gmsh.model.occ.addBox(10, 3, 3, 20, 4, 4)
         gmsh.model.occ.cut([(3, outer)], [(3, inner)])
         gmsh.model.occ.synchronize()
-        gmsh.option.setNumber("Mesh.MeshSizeMax", 2.5)
+        gmsh.option.setNumber("Mesh.MeshSizeMax", size)
         gmsh.model.mesh.generate(3)
-        msh = folder / "box_cavity.msh"
-        gmsh.write(str(msh))
+        if order > 1:
+            gmsh.model.mesh.setOrder(order)
+        gmsh.write(str(path))
     finally:
         gmsh.finalize()
+    return path
+
+
+@pytest.fixture(scope="module")
+def gmsh_files(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("gmsh")
+    msh = gmsh_box(folder / "box_cavity.msh", 2.5)
     import meshio
 
     vtu = folder / "box_cavity.vtu"
@@ -135,23 +142,7 @@ def test_relative_path_from_scene_folder(pneunet_tables, gmsh_files, tmp_path):
 @pytest.fixture(scope="module")
 def gmsh_tetra10(tmp_path_factory):
     """The box with its cavity meshed by gmsh with second-order (10-node) tets."""
-    folder = tmp_path_factory.mktemp("gmsh10")
-    gmsh.initialize(["-nopopup"])
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.model.add("box_with_cavity_10")
-        outer = gmsh.model.occ.addBox(0, 0, 0, 40, 10, 10)
-        inner = gmsh.model.occ.addBox(10, 3, 3, 20, 4, 4)
-        gmsh.model.occ.cut([(3, outer)], [(3, inner)])
-        gmsh.model.occ.synchronize()
-        gmsh.option.setNumber("Mesh.MeshSizeMax", 4.0)
-        gmsh.model.mesh.generate(3)
-        gmsh.model.mesh.setOrder(2)
-        msh = folder / "box_cavity_10.msh"
-        gmsh.write(str(msh))
-    finally:
-        gmsh.finalize()
-    return msh
+    return gmsh_box(tmp_path_factory.mktemp("gmsh10") / "box_cavity_10.msh", 4.0, order=2)
 
 
 def test_gmsh_tetra10_is_read_with_its_edge_nodes(pneunet_tables, gmsh_tetra10, tmp_path):
