@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from warpfinger.fem.assembly import Assembler
 from warpfinger.fem.elements import TetP2
@@ -137,10 +138,11 @@ def _terms(model):
     qp = QuadraturePoints.from_model(model)
     mesh = model.mesh
     return [YeohDeviatoricQP(TetP2, qp, C10, C20, C30), VolumetricCorner(TetP2, qp, BULK),
-            FollowerPressureCurved(TetP2, mesh.pressure_faces6, mesh.pressure_face6_cavity)]
+            FollowerPressureCurved(TetP2, mesh.pressure_faces6, mesh.pressure_face6_cavity),
+            VolumetricCorner(TetP2, qp, BULK, "consistent")]
 
 
-@pytest.mark.parametrize("which", [0, 1, 2])
+@pytest.mark.parametrize("which", [0, 1, 2, 3])
 def test_gradient_and_hessian_are_derivatives(finger_p2, which):
     """g . d = (E(x + h d) - E(x - h d)) / 2h and H d = (g(x + h d) - g(x - h d)) / 2h.
 
@@ -160,12 +162,15 @@ def test_gradient_and_hessian_are_derivatives(finger_p2, which):
     assert np.sum(g * d) == pytest.approx(fd, rel=2e-6)
     H = term.hessian(x, loads)
     K, low = Assembler(len(x)).assemble([H])
-    if low is not None:
-        K = K + low[0].T @ sp.diags(low[1]) @ low[0]
     Kd = K @ d.ravel()
+    if low is not None:   # + B^T diag(w) B d, or B^T C^-1 B d (the consistent pressure mass)
+        B, w = low
+        Bd = B @ d.ravel()
+        Kd = Kd + B.T @ (w * Bd if not sp.issparse(w) else spla.splu(w.tocsc()).solve(Bd))
     fdg = ((term.gradient(x + h * d, loads) - term.gradient(x - h * d, loads)) / (2 * h)).ravel()
     assert np.linalg.norm(Kd - fdg) <= 1e-6 * np.linalg.norm(fdg)
-    # Symmetric: an energy's Hessian (the pressure's once summed over the closed cavity).
+    # Symmetric: an energy's Hessian (the pressure's once summed over the closed cavity;
+    # the low-rank part B^T W B is symmetric by construction).
     assert abs(K - K.T).max() <= 1e-12 * abs(K).max()
 
 

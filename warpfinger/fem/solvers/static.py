@@ -65,7 +65,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from warpfinger.fem.assembly import Assembler, block_indices
 from warpfinger.fem.contact import linear_tet_volumes
@@ -285,9 +284,10 @@ class SolverStatic:
         """K = -dr/dx (3n x 3n), exact but for the contact curvature (module docstring)."""
         K, B = self.tangent_parts(x, pressure)
         if B is not None:
-            C = self._coupling_inverse
-            K = K + (B.T @ sp.diags(self._node_stiffness) @ B if C is None else
-                     sp.csr_matrix(B.T @ spla.splu(C.tocsc()).solve(B.toarray())))
+            if self._coupling_inverse is not None:
+                raise ValueError("tangent: with the consistent pressure mass the volume "
+                                 "coupling B^T (K M^-1) B is dense; use tangent_parts")
+            K = K + (B.T @ sp.diags(self._node_stiffness) @ B)
         return K.tocsr()
 
     def _patterns(self):

@@ -38,15 +38,6 @@ class QuadraturePoints:
     corner_weights: np.ndarray
 
     @classmethod
-    def of(cls, family, points, cells, degree: int | None = None) -> QuadraturePoints:
-        degree = getattr(family, "quadrature_degree", family.order) if degree is None else degree
-        xi, w = family.quadrature(degree)
-        grads, jac = family.rest_gradients(points, cells, xi)
-        corner = np.column_stack([1.0 - xi.sum(axis=1), xi])
-        return cls(cells=np.asarray(cells, dtype=np.int64), gradients=grads,
-                   weights=jac * w[None, :], corner_weights=corner)
-
-    @classmethod
     def from_model(cls, model) -> QuadraturePoints:
         """The rule ``build_model`` tabulated (``Model.qp_gradients_np``, ``qp_weights_np``),
         so host terms and device kernels share the same rest data."""

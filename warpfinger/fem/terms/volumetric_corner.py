@@ -91,13 +91,6 @@ class VolumetricCorner(EnergyTerm):
             return sp.diags(1.0 / self.node_stiffness)
         return (self.mass / self.bulk).tocsr()
 
-    def coupling(self, B):
-        """B^T W B, W the volume coupling (K / V_a, or K M^-1: dense in B's columns,
-        for small systems and checks)."""
-        if self.mass is None:
-            return B.T @ sp.diags(self.node_stiffness) @ B
-        return sp.csr_matrix(B.T @ (self.bulk * self._mass_lu.solve(B.toarray())))
-
     def _jacobians(self, x):
         F = self.qp.deformation_gradients(x)
         return F, np.linalg.det(F)
