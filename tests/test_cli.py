@@ -68,3 +68,14 @@ def test_errors_are_one_line(tmp_path, args, fragment):
 def test_help_lists_commands():
     result = run_cli("--help")
     assert result.returncode == 0 and "mesh" in result.stdout
+
+
+def test_warp_start_up_is_quiet_unless_verbose():
+    """Warp's banner, module-load lines and the native CUDA-driver warning stay out of a
+    command's output; ``--verbose`` shows the banner."""
+    quiet = run_cli("mesh", "cantilever", "--max-size-mm", "20")
+    assert quiet.returncode == 0, quiet.stderr
+    assert "Warp" not in quiet.stdout + quiet.stderr
+    loud = run_cli("mesh", "cantilever", "--max-size-mm", "20", "--verbose")
+    assert loud.returncode == 0, loud.stderr
+    assert "initialized" in loud.stdout + loud.stderr

@@ -300,7 +300,10 @@ def _study_child(duration: float, queue) -> None:
     from warpfinger.run.runs import write_case
     from warpfinger.run.simulate import CaseRunner, _case_results
 
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+
+    init_warp()
     scene = load_scene("pneunet", [])
     mesh = build_mesh(scene)
     cases = plan_cases(scene) + plan_cases(scene, schedule="random")
@@ -434,8 +437,9 @@ def main() -> None:
     p.add_argument("--note", default="", help="text appended to the section")
     p.add_argument("--no-md", action="store_true", help="print only; leave BENCHMARKS.md")
     args = p.parse_args()
-    wp.config.quiet = True
-    wp.init()
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     info = machine()
     print(info, file=sys.stderr)
     rows = throughput(args.repeats, args.quick)

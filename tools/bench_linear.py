@@ -246,7 +246,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.layers is not None:
         LAYERS.append(f"mesh.min_layers={args.layers}")
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     path = Path(args.results)
     res = json.loads(path.read_text()) if path.exists() else {}
     res["machine"] = _machine()

@@ -101,8 +101,9 @@ def main(argv=None):
     import warp as wp
 
     wp.config.kernel_cache_dir = cache
-    wp.config.quiet = True
-    wp.init()
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     from warpfinger.kernels import fem, fem_p2
 
     from warpfinger.fem.model import build_model

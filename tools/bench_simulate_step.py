@@ -124,7 +124,9 @@ def main(argv=None) -> int:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="scene override, as for warpfinger simulate")
     args = p.parse_args(argv)
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     overrides = [] if args.max_size_mm is None else [f"mesh.max_size_mm={args.max_size_mm}"]
     overrides += args.overrides
     scene = load_scene("pneunet", overrides)

@@ -96,7 +96,9 @@ def main() -> None:
                    help="mesh size (default: the scene's)")
     p.add_argument("--kernels", action="store_true", help="time each launch of one step")
     args = p.parse_args()
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     if args.kernels:
         kernels(args.device, args.steps, args.max_size_mm)
         return

@@ -44,7 +44,9 @@ def main(argv=None) -> int:
     ap.add_argument("--contact", choices=("scene", "off"), default="scene")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     extra = [] if args.contact == "scene" else ["contact.enabled=false"]
     scene = load_scene("pneunet", [f"mesh.max_size_mm={args.max_size_mm}",
                                    f"mesh.min_layers={args.layers}", *extra])

@@ -85,7 +85,9 @@ def main(argv=None) -> int:
     ap.add_argument("--section", default=SECTION, help=f"BENCHMARKS.md section (default: {SECTION})")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     run = args.out / "run"
     summary = load_summary(run)
     cases = load_run(run)

@@ -25,8 +25,9 @@ def main():
     ap.add_argument("--pressure-kpa", type=float, default=4.0)
     ap.add_argument("--solve", action="store_true", help="time whole solves instead")
     args = ap.parse_args()
-    wp.config.quiet = True
-    wp.init()
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     scene = load_scene("pneunet", args.set)
     mesh = build_mesh(scene)
     model = build_model(scene, mesh)

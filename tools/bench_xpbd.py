@@ -105,7 +105,9 @@ def main(argv=None) -> int:
                    help="BENCHMARKS.md section to write (another pressure or mesh: its own)")
     p.add_argument("--no-md", action="store_true")
     args = p.parse_args(argv)
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     scene, mesh, model, probes = level_finger(args.max_size_mm, args.layers, args.ramp_s,
                                               args.hold_s, args.contact == "on", args.device)
     spec = plan_cases(scene, schedule="levels", levels=[args.pressure_kpa * 1e3])[0]

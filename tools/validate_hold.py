@@ -176,7 +176,9 @@ def main(argv=None) -> int:
     ap.add_argument("--note", default="", help="text appended under the checks")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     rows = []
     for path in args.cases:
         rows.append(check_case(path, args.window, args.stride))

@@ -87,7 +87,9 @@ def main(argv=None) -> int:
                     help="target steps T [us] of the mass-scaling columns")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     targets = [t * 1e-6 for t in args.targets_us]
     rows, meshes = [], []
     for run in args.run:

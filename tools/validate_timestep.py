@@ -133,7 +133,9 @@ def main(argv=None) -> int:
     ap.add_argument("--note", default="", help="text appended to the section")
     ap.add_argument("--no-md", action="store_true", help="print only")
     args = ap.parse_args(argv)
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     rows, meshes, t0 = [], [], time.perf_counter()
     for run in args.run:
         cases = [c for c in load_run(run) if args.cases is None or c.name in args.cases]

@@ -215,7 +215,10 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     import warp as wp
 
-    wp.config.quiet = True
+    from warpfinger.warp_runtime import init_warp
+
+
+    init_warp()
     cmd = "python tools/validate_xpbd.py " + " ".join(argv if argv is not None else sys.argv[1:])
     if args.part == "hold":
         body = hold_study(args, cmd)

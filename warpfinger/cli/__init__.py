@@ -47,6 +47,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     for module in (simulate, export, sweep, reproduce, design):
         module.register(sub)
+    for command in sub.choices.values():
+        command.add_argument("--verbose", action="store_true",
+                             help="show Warp's start-up and module-load lines")
     return parser
 
 
@@ -120,6 +123,9 @@ def main(argv=None) -> int:
     # The command line as given, for the records that name it (summary.json, report.md).
     args.command_line = shlex.join(["warpfinger", *(sys.argv[1:] if argv is None else argv)])
     try:
+        from warpfinger.warp_runtime import init_warp
+
+        init_warp(args.verbose)
         return args.run(args)
     except WarpfingerError as exc:
         print(f"warpfinger: error: {exc}", file=sys.stderr)

@@ -112,9 +112,9 @@ def _check_device(name: str) -> str:
     import warp as wp
 
     from warpfinger.errors import WarpfingerError
+    from warpfinger.warp_runtime import init_warp
 
-    wp.config.quiet = True
-    wp.init()
+    init_warp()
     names = [d.alias for d in wp.get_devices()]
     if name not in names:
         raise WarpfingerError(f"device '{name}' is not available (Warp sees: {', '.join(names)})")

@@ -28,6 +28,7 @@ from warpfinger.run.progress import Progress
 from warpfinger.fem.solvers.equilibrium import Equilibrium, equilibrium_for  # noqa: F401
 from warpfinger.fem.solvers.stepping import Stepper
 from warpfinger.run.runs import write_case, write_summary
+from warpfinger.warp_runtime import init_warp
 
 RELAX_TOL = 1e-4
 """Equilibrium tolerance of the settle and quasi-static solves: largest free-node residual
@@ -517,10 +518,9 @@ def _worker_init(scene, mesh, device, quasi_static, duration, show_progress, set
                  settle_result) -> None:
     """Build this worker's runner and give it the parent's settled state."""
     global _worker_runner
-    import warp as wp
 
     exit_with_parent(os.getppid())
-    wp.config.quiet = True
+    init_warp()
     runner = CaseRunner(scene, mesh, device=device, quasi_static=quasi_static,
                         duration=duration, stream=_LineStream(sys.stderr) if show_progress
                         else None)

@@ -28,6 +28,7 @@ import time
 import numpy as np
 
 from warpfinger.errors import SceneError, WarpfingerError
+from warpfinger.warp_runtime import init_warp
 
 __all__ = ["DesignError", "Axis", "Design", "StudyOptions", "parse_vary", "grid",
            "latin_hypercube", "plan_designs", "source_hash", "run_design", "design_metrics",
@@ -322,16 +323,6 @@ def plan_designs(text: str, points: list[dict], options: StudyOptions) -> list[D
 
 # --- The task of one design ----------------------------------------------------------------
 
-def _quiet_warp() -> None:
-    """No banner or module-load lines from every worker (``quiet`` in older Warp,
-    ``log_level`` in newer)."""
-    import warp as wp
-
-    wp.config.quiet = True
-    if hasattr(wp, "LOG_ERROR"):
-        wp.config.log_level = wp.LOG_ERROR
-
-
 def _load_threaded_libraries() -> None:
     """Load BLAS and MKL (PARDISO) now: a thread limit holds for the libraries loaded
     when it is set."""
@@ -392,7 +383,7 @@ def run_design(task: dict) -> dict:
 
     from threadpoolctl import threadpool_limits
 
-    _quiet_warp()
+    init_warp()
     _announce(task["id"])
     _fault_hook(task["id"])
     start = time.perf_counter()

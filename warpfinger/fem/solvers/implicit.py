@@ -417,7 +417,8 @@ class SolverImplicit(Solver):
     def _reuse(self, rf):
         """The step with the kept factors (modified Newton), or None where there are none
         for this inertia weight, the solve fails or the step does not descend."""
-        if self._factored is None or self._factored[0] != self.inertia.weight:
+        if self._factored is None or not math.isclose(self._factored[0], self.inertia.weight,
+                                                      rel_tol=1e-9):
             return None
         rhs = np.concatenate([rf, np.zeros(self._factored[1])])
         try:
