@@ -372,3 +372,27 @@ def test_substrate_is_refused():
     model = build_model(scene, build_mesh(scene))
     with pytest.raises(SolverTermError, match="implicit.*substrate"):
         SolverImplicit(model, scene.solver, substrate=SubstrateStrip.from_scene(model, scene))
+
+
+def test_factors_are_kept_across_steps_that_differ_by_rounding():
+    """Modified Newton reuses the kept factors while the inertia weight is the one they were
+    built with; frame substeps that differ in the last bit ((t_end - t_start) / n) must
+    count as the same weight, or every step refactors (seen on the 6 mm P2 finger: 2.2
+    factorisations a step), while a halved step must not reuse them."""
+    _, model, solver = cantilever("bdf2", ["solver.implicit_dt_ms=40"])
+    _, phi = first_mode(solver)
+    x = model.rest_positions_np + 1e-4 * phi / np.abs(phi).max()
+    pressure, f_const = solver.static._loads(model.control())
+    rf = solver.static.residual(x, pressure, f_const).ravel()[solver.static.free]
+    c = 2.0 * 0.04 / 3.0
+    solver.inertia.set_step(c, x, anchor=x)
+    d = solver._factor(x, pressure, rf)
+    assert d is not None and np.dot(rf, d) > 0.0
+    # BDF2's c = h (1 + w) / (1 + 2 w) with w = 1 + 2 ulp: the weight moves by a few ulp.
+    solver.inertia.set_step(c * (1.0 + 4.0 * U), x, anchor=x)
+    again = solver._reuse(rf)
+    assert again is not None
+    # The same factors solve the same system: the same step to rounding.
+    assert np.abs(again - d).max() <= 1e-9 * np.abs(d).max()
+    solver.inertia.set_step(0.5 * c, x, anchor=x)              # a halved step
+    assert solver._reuse(rf) is None
