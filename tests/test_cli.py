@@ -10,9 +10,9 @@ import pytest
 from warpfinger.cli import main
 
 
-def run_cli(*args):
+def run_cli(*args, cwd=None):
     return subprocess.run([sys.executable, "-m", "warpfinger", *args], capture_output=True,
-                          text=True, timeout=120)
+                          text=True, timeout=120, cwd=cwd)
 
 
 def test_mesh_json_summary(capsys):
@@ -55,9 +55,13 @@ def test_mesh_vtu_opens(tmp_path):
     (["mesh", "pneunet", "--max-size-mm", "-1"], "max_size_mm = -1.0: must be > 0"),
     (["mesh", "nowhere"], "scene 'nowhere' not found"),
     (["mesh", "pneunet", "--out", "x.stl"], "--out x.stl: the extension must be"),
+    (["simulate", "cantilever", "--jobs", "2", "--scheduler", "tcp://127.0.0.1:1"],
+     "--scheduler and --jobs"),
+    (["simulate", "cantilever", "--max-size-mm", "20", "--duration-s", "0.01",
+      "--scheduler", "tcp://127.0.0.1:1", "--out", "x.stl"], "cannot reach tcp://127.0.0.1:1"),
 ])
 def test_errors_are_one_line(tmp_path, args, fragment):
-    result = run_cli(*args)
+    result = run_cli(*args, cwd=tmp_path)
     assert result.returncode == 2
     assert fragment in result.stderr
     assert "Traceback" not in result.stderr

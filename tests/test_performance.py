@@ -178,15 +178,23 @@ def test_batch_layout_offsets_every_index():
 
 @pytest.mark.slow
 def test_jobs_two_gives_the_case_files_of_jobs_one(tmp_path):
-    # Workers get the settled state's very bits and run the same code on the same data.
+    # Dask workers (a LocalCluster of two, or a running cluster) get the settled state's very bits and run the same code on the same data.
     scene = load_scene("cantilever", ["mesh.max_size_mm=5", "mesh.min_layers=1"])
     cases = plan_cases(scene, levels=[1e-5, 2e-5])
     for jobs in (1, 2):
         simulate(scene, cases, tmp_path / f"j{jobs}", duration=0.03, quasi_static=False,
                  stream=None, jobs=jobs)
+    # The same cases on a running cluster, by its address (simulate --scheduler).
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=None, silence_logs=40) as cluster:
+        simulate(scene, cases, tmp_path / "remote", duration=0.03, quasi_static=False,
+                 stream=None, scheduler=cluster.scheduler_address)
     one, two = load_run(tmp_path / "j1"), load_run(tmp_path / "j2")
+    remote = load_run(tmp_path / "remote")
     assert [c.name for c in one] == [c.name for c in two] == ["tip10uN", "tip20uN"]
-    for c1, c2 in zip(one, two):
+    for c1, c2 in [*zip(one, two), *zip(one, remote)]:
         assert set(c1.arrays) == set(c2.arrays)
         for key in c1.arrays:
             np.testing.assert_array_equal(c1[key], c2[key], err_msg=key)

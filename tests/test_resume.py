@@ -142,7 +142,7 @@ def test_a_finished_run_simulates_nothing_and_force_redoes_it(whole, tmp_path, m
     # the runner again, and write what it returns.
     replayed = []
 
-    def replay(runner, cases, jobs, stream):
+    def replay(runner, cases, client, stream):
         from warpfinger.run.runs import load_case
 
         for spec in cases:

@@ -155,35 +155,33 @@ def test_blow_up_keeps_good_frames_and_names_the_step(tmp_path, monkeypatch):
 
 
 _ORPHAN_PARENT = """
-import multiprocessing, os, sys, time
-from warpfinger.run.simulate import exit_with_parent
-
-def child(parent):
-    exit_with_parent(parent, period=0.05)
-    time.sleep(60)
+import json, os, sys
+from warpfinger.run.cluster import connect
 
 if __name__ == "__main__":
-    p = multiprocessing.get_context("spawn").Process(target=child, args=(os.getpid(),))
-    p.start()
-    with open(sys.argv[1], "w") as f:
-        f.write(str(p.pid))
-    time.sleep(1.0)   # the child is up and watching
-    os._exit(0)       # the parent dies without cleaning up, as under SIGKILL
+    with connect(2) as client:
+        pids = sorted(client.run(os.getpid).values())
+        with open(sys.argv[1], "w") as f:
+            json.dump(pids, f)
+        os._exit(0)       # the parent dies without cleaning up, as under SIGKILL
 """
 
 
-def test_a_worker_ends_when_its_parent_is_killed(tmp_path):
+def test_workers_end_when_their_parent_is_killed(tmp_path):
+    """simulate's workers (a Dask LocalCluster) must not go on simulating, unseen, on
+    cores the user believes free once the command that started them is gone."""
     script = tmp_path / "parent.py"
     script.write_text(_ORPHAN_PARENT)
-    pid_file = tmp_path / "child.pid"
-    # No pipes: the child must not hold any stream this test waits on.
+    pid_file = tmp_path / "workers.json"
+    # No pipes: the workers must not hold any stream this test waits on.
     subprocess.run([sys.executable, str(script), str(pid_file)], stdin=subprocess.DEVNULL,
-                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=60, check=True)
-    pid = int(pid_file.read_text())
-    deadline = time.monotonic() + 10.0
-    while time.monotonic() < deadline and _alive(pid):
-        time.sleep(0.05)
-    assert not _alive(pid)
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=120, check=True)
+    pids = json.loads(pid_file.read_text())
+    assert len(pids) == 2
+    deadline = time.monotonic() + 30.0
+    while time.monotonic() < deadline and any(_alive(pid) for pid in pids):
+        time.sleep(0.1)
+    assert not any(_alive(pid) for pid in pids)
 
 
 def _alive(pid: int) -> bool:

@@ -27,7 +27,11 @@ def register(sub) -> None:
     p.add_argument("--device", default=None,
                    help="Warp device, cpu or cuda:N (default: the scene's [solver] device)")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
-                   help="cases simulated side by side (default: one per CPU core)")
+                   help="cases simulated side by side on a local Dask cluster (default: "
+                        "one worker per CPU core)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="simulate the cases on a running Dask cluster, tcp://HOST:PORT or a "
+                        "scheduler file")
     p.add_argument("--set", dest="overrides", action="append", default=[],
                    metavar="SECTION.KEY=VALUE",
                    help="override a key of the default scene (repeatable; after --quick's)")
@@ -45,7 +49,8 @@ def cmd_reproduce(args) -> int:
         _check_device(args.device)
     options = StudyOptions(out=Path(args.out), quick=args.quick, substrate=args.substrate,
                            device=args.device, overrides=tuple(args.overrides),
-                           jobs=args.jobs, exports=not args.no_export,
+                           jobs=args.jobs, scheduler=args.scheduler,
+                           exports=not args.no_export,
                            command=args.command_line)
     summary = run_study(options)
     for claim in summary["claims"]:

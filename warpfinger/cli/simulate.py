@@ -34,8 +34,12 @@ def register(sub) -> None:
     p.add_argument("--device", default=None,
                    help="Warp device, cpu or cuda:N (default: the scene's [solver] device)")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
-                   help="cases run side by side in N worker processes (default: min(cases, "
-                        "CPU cores)); results are bit for bit those of --jobs 1")
+                   help="cases run side by side on a local Dask cluster of N worker processes "
+                        "(default: min(cases, CPU cores)); results are bit for bit those of "
+                        "--jobs 1")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run the cases on a running Dask cluster, tcp://HOST:PORT or a "
+                        "scheduler file, instead of a local one")
     p.add_argument("--max-size-mm", type=float, default=None, metavar="H",
                    help="mesh grid spacing [mm] (default: the scene's)")
     p.add_argument("--out", default=None, metavar="DIR",
@@ -73,6 +77,9 @@ def cmd_simulate(args) -> int:
         raise WarpfingerError(f"--duration-s {args.duration_s}: must be a positive number")
     if args.jobs is not None and args.jobs < 1:
         raise WarpfingerError(f"--jobs {args.jobs}: must be at least 1")
+    if args.jobs is not None and args.scheduler is not None:
+        raise WarpfingerError("--scheduler and --jobs: the cluster's workers are its own; "
+                              "give one of them")
     load, _ = driving_load(scene)
     levels = None
     if args.pressure_kpa is not None:
@@ -94,7 +101,8 @@ def cmd_simulate(args) -> int:
         summary = simulate(scene, cases, out, device=device,
                            quasi_static=True if args.quasi_static else None,
                            duration=args.duration_s, exporters=exporters, jobs=args.jobs,
-                           command=args.command_line, force=args.force)
+                           command=args.command_line, force=args.force,
+                           scheduler=args.scheduler)
         written = exporters.close()
     for name, case in summary["cases"].items():
         final = case["final_tip_displacement_mm"]

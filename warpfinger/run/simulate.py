@@ -392,17 +392,20 @@ def case_summary(spec: CaseSpec, result: dict) -> dict:
 def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
              quasi_static: bool | None = None, duration: float | None = None,
              mesh=None, command: str = "", stream=sys.stderr, exporters=None,
-             jobs: int | None = 1, force: bool = False) -> dict:
+             jobs: int | None = 1, force: bool = False,
+             scheduler: str | None = None) -> dict:
     """Simulate ``cases`` of ``scene`` and write ``out_dir/<case>.npz`` and ``summary.json``.
 
     Args:
         exporters: A :class:`warpfinger.cli.export.Exporters` (USD, rerun, ParaView); each
             finished case is written to them from its saved file, exactly as
             ``warpfinger export`` would.
-        jobs: Worker processes running cases side by side (None: min(cases, CPU cores)).
-            The settled state is computed once here and handed to every worker, so each
-            case's arrays are bit for bit those of ``jobs=1``; files, exports and the
-            summary are still written in case order.
+        jobs: Dask worker processes of a LocalCluster running cases side by side (None:
+            min(cases, CPU cores)). The settled state is computed once here and handed to
+            every worker, so each case's arrays are bit for bit those of ``jobs=1``; files,
+            exports and the summary are still written here, in case order.
+        scheduler: A running Dask cluster (``tcp://HOST:PORT`` or a scheduler file) for
+            the cases instead of a LocalCluster (``jobs`` is then ignored).
         force: Simulate every case of ``cases`` again, also those ``out_dir`` holds
             finished (by default those are skipped, see :func:`_reused_cases`).
 
@@ -427,31 +430,34 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
     planned = cases
     earlier, cases = _reused_cases(runner, cases, out_dir, force, stream)
     job_count = _job_count(jobs, len(cases))
-    out_dir.mkdir(parents=True, exist_ok=True)
-    if exporters is not None:   # the skipped cases, from their files, as if just run
-        to_run = {spec.name for spec in cases}
-        for spec in planned:
-            if spec.name not in to_run:
-                _export_case(exporters, out_dir / f"{spec.name}.npz")
-    summary = {"scene": scene.name, "warpfinger_version": __version__,
-               "warp_version": wp.config.version, "device": device,
-               "solver": scene.solver.kind, "quasi_static": runner.quasi_static,
-               "linear_solver": None if runner.static is None else runner.static.linear.name,
-               "command": command, "node_count": mesh.node_count, "tet_count": mesh.tet_count,
-               "element_order": mesh.order, "cases": earlier}
-    for spec, result in _case_results(runner, cases, job_count, stream):
-        summary["cases"][spec.name] = dict(case_summary(spec, result), command=command)
-        if result["failure"] is None:
-            path = write_case(out_dir, result["arrays"])
-            if exporters is not None:
-                _export_case(exporters, path)
-        elif len(result["arrays"]["time_s"]):
-            write_case(out_dir, result["arrays"], partial=True)
-        write_summary(out_dir, summary)
-        if result["failure"] is not None:
-            raise result["failure"]
-    if not cases:   # every case was finished already: the summary still lists them all
-        write_summary(out_dir, summary)
+    # Workers first: an unreachable cluster stops the run before anything is computed
+    # or written.
+    with _workers(job_count, scheduler, len(cases)) as client:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if exporters is not None:   # the skipped cases, from their files, as if just run
+            to_run = {spec.name for spec in cases}
+            for spec in planned:
+                if spec.name not in to_run:
+                    _export_case(exporters, out_dir / f"{spec.name}.npz")
+        summary = {"scene": scene.name, "warpfinger_version": __version__,
+                   "warp_version": wp.config.version, "device": device,
+                   "solver": scene.solver.kind, "quasi_static": runner.quasi_static,
+                   "linear_solver": None if runner.static is None else runner.static.linear.name,
+                   "command": command, "node_count": mesh.node_count, "tet_count": mesh.tet_count,
+                   "element_order": mesh.order, "cases": earlier}
+        for spec, result in _case_results(runner, cases, client, stream):
+            summary["cases"][spec.name] = dict(case_summary(spec, result), command=command)
+            if result["failure"] is None:
+                path = write_case(out_dir, result["arrays"])
+                if exporters is not None:
+                    _export_case(exporters, path)
+            elif len(result["arrays"]["time_s"]):
+                write_case(out_dir, result["arrays"], partial=True)
+            write_summary(out_dir, summary)
+            if result["failure"] is not None:
+                raise result["failure"]
+        if not cases:   # every case was finished already: the summary still lists them all
+            write_summary(out_dir, summary)
     return summary
 
 
@@ -469,33 +475,54 @@ def _job_count(jobs: int | None, case_count: int) -> int:
     return min(jobs, max(case_count, 1))
 
 
-def _case_results(runner: CaseRunner, cases: list[CaseSpec], jobs: int, stream):
-    """Yield (spec, result) in case order, from this process or from ``jobs`` workers."""
-    if jobs <= 1:
+def _workers(jobs: int, scheduler: str | None, case_count: int):
+    """A Dask client for the cases (``warpfinger.run.cluster.connect``): a LocalCluster of
+    ``jobs`` processes, or the cluster at ``scheduler``; None (this process) for one job
+    without a scheduler or nothing to run."""
+    import contextlib
+
+    if case_count == 0 or (jobs <= 1 and scheduler is None):
+        return contextlib.nullcontext(None)
+    from warpfinger.run.cluster import connect
+
+    return connect(jobs, scheduler)
+
+
+def _case_results(runner: CaseRunner, cases: list[CaseSpec], client, stream):
+    """Yield (spec, result) in case order: from this process (``client`` None), or from
+    the Dask workers of ``client`` (:func:`_workers`).
+
+    The settle runs once, here; every worker gets the settled state's very bits (scattered
+    once to each worker), so its cases are bit for bit those of this process. A worker lost
+    mid-case has its case rerun on another (``retries``); results are taken in case order.
+    """
+    if client is None:
         for spec in cases:
             yield spec, runner.run(spec)
         return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
+    import uuid
 
     runner.settle()   # once, here: every worker starts from these very bits
     settled = {name: getattr(runner._settled, name).numpy() for name in _STATE_ARRAYS}
-    init = (runner.scene, runner.mesh, str(runner.model.device), runner.quasi_static,
-            runner.duration, stream is not None, settled, runner._settle_result)
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_worker_init, initargs=init)
+    init = {"key": uuid.uuid4().hex, "scene": runner.scene, "mesh": runner.mesh,
+            "device": str(runner.model.device), "quasi_static": runner.quasi_static,
+            "duration": runner.duration, "show_progress": stream is not None,
+            "settled": settled, "settle_result": runner._settle_result}
+    [setup] = client.scatter([init], broadcast=True, hash=False)
+    futures = [client.submit(_dask_case, setup, spec, key=f"case-{spec.name}-{init['key']}",
+                             pure=False, retries=2) for spec in cases]
     try:
-        futures = [pool.submit(_worker_run, spec) for spec in cases]
         for spec, future in zip(cases, futures):
             result = future.result()
             result["failure"] = _rebuild_failure(result["failure"])
             yield spec, result
     finally:
-        pool.shutdown(wait=True, cancel_futures=True)
+        client.cancel([f for f in futures if not f.done()])
 
 
 _STATE_ARRAYS = ("particle_q", "particle_q_lo", "particle_qd", "particle_f", "node_volume")
 _worker_runner: CaseRunner | None = None
+_worker_key: str | None = None
 
 
 class _LineStream:
@@ -514,39 +541,24 @@ class _LineStream:
         self._stream.flush()
 
 
-def _worker_init(scene, mesh, device, quasi_static, duration, show_progress, settled,
-                 settle_result) -> None:
-    """Build this worker's runner and give it the parent's settled state."""
-    global _worker_runner
+def _dask_case(setup: dict, spec: CaseSpec) -> dict:
+    """One case on a Dask worker. The worker builds its runner (model, solver, the settled
+    state) once per ``simulate`` call (``setup["key"]``) and keeps it for that call's
+    other cases."""
+    global _worker_runner, _worker_key
 
-    exit_with_parent(os.getppid())
-    init_warp()
-    runner = CaseRunner(scene, mesh, device=device, quasi_static=quasi_static,
-                        duration=duration, stream=_LineStream(sys.stderr) if show_progress
-                        else None)
-    state = runner.model.state()
-    for name in _STATE_ARRAYS:
-        getattr(state, name).assign(settled[name])
-    runner._settled, runner._settle_result = state, settle_result
-    _worker_runner = runner
-
-
-def exit_with_parent(parent: int, period: float = 2.0) -> None:
-    """End this process once ``parent`` is gone.
-
-    A worker whose parent was killed (SIGTERM or SIGKILL, which it cannot forward; Ctrl-C
-    reaches the whole process group) would otherwise go on simulating, unseen, on a core
-    the user believes free. A daemon thread checks every ``period`` seconds whether this
-    process has been re-parented.
-    """
-    import threading
-
-    def watch():
-        while os.getppid() == parent:
-            time.sleep(period)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True, name="warpfinger-parent-watch").start()
+    if _worker_key != setup["key"]:
+        init_warp()
+        runner = CaseRunner(setup["scene"], setup["mesh"], device=setup["device"],
+                            quasi_static=setup["quasi_static"], duration=setup["duration"],
+                            stream=_LineStream(sys.stderr) if setup["show_progress"]
+                            else None)
+        state = runner.model.state()
+        for name in _STATE_ARRAYS:
+            getattr(state, name).assign(setup["settled"][name])
+        runner._settled, runner._settle_result = state, setup["settle_result"]
+        _worker_runner, _worker_key = runner, setup["key"]
+    return _worker_run(spec)
 
 
 def _worker_run(spec: CaseSpec) -> dict:

@@ -16,7 +16,6 @@ per-design task (:func:`run_design`), execution and storage
 from __future__ import annotations
 
 from dataclasses import dataclass
-import functools
 import hashlib
 import itertools
 import json
@@ -28,6 +27,7 @@ import time
 import numpy as np
 
 from warpfinger.errors import SceneError, WarpfingerError
+from warpfinger.run.cluster import source_hash
 from warpfinger.warp_runtime import init_warp
 
 __all__ = ["DesignError", "Axis", "Design", "StudyOptions", "parse_vary", "grid",
@@ -258,29 +258,6 @@ class Design:
     overrides: tuple[str, ...]
     scene_toml: str
     digest: str
-
-
-@functools.lru_cache(maxsize=1)
-def source_hash() -> str:
-    """SHA-256 over warpfinger's source files (package, kernels, scenes), names included.
-
-    Computed once per process, so one study compares every design against one version.
-    """
-    import importlib.util
-
-    roots = [("warpfinger", Path(__file__).resolve().parents[1])]
-    for name in ("warpfinger.kernels", "warpfinger.scenes"):
-        spec = importlib.util.find_spec(name)
-        for loc in (spec.submodule_search_locations or []) if spec else []:
-            if Path(loc).resolve() != roots[0][1] / name.split(".")[1]:
-                roots.append((name.replace(".", "/"), Path(loc).resolve()))
-    h = hashlib.sha256()
-    for label, root in roots:
-        for path in sorted(root.rglob("*")):
-            if path.suffix in (".py", ".toml") and "__pycache__" not in path.parts:
-                h.update(f"{label}/{path.relative_to(root).as_posix()}\0".encode())
-                h.update(path.read_bytes() + b"\0")
-    return h.hexdigest()
 
 
 def base_tables(scene: str, overrides) -> tuple[str, Path | None, str, dict]:

@@ -19,6 +19,7 @@ import time
 
 import numpy as np
 
+from warpfinger.run.cluster import check_versions as _check_versions, connect
 from warpfinger.study import design as _design
 from warpfinger.study.design import EVENT_TOPIC, Design, DesignError, StudyOptions
 
@@ -203,75 +204,15 @@ def _serial(design: Design, scene: tuple, options: StudyOptions, timeout_s) -> d
         signal.signal(signal.SIGALRM, old)
 
 
-class _connect:
-    """A Dask client: to ``execution.scheduler``, else to a new LocalCluster (closed after)."""
-
-    def __init__(self, execution: Execution, stream):
-        self.execution, self.stream, self.cluster, self.client = execution, stream, None, None
-
-    def __enter__(self):
-        import dask
-        from distributed import Client, LocalCluster
-
-        ex = self.execution
-        try:
-            if ex.scheduler is not None:
-                if Path(ex.scheduler).is_file():
-                    self.client = Client(scheduler_file=ex.scheduler, timeout="20s")
-                else:
-                    self.client = Client(ex.scheduler, timeout="20s")
-                self.client.wait_for_workers(1, timeout=60)
-            else:
-                # One design per worker at a time: none waits behind another on a busy worker.
-                with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
-                    self.cluster = LocalCluster(
-                        n_workers=ex.workers, threads_per_worker=1, processes=True,
-                        dashboard_address=":0" if ex.dashboard else None,
-                        silence_logs=40)
-                self.client = Client(self.cluster)
-        except (OSError, TimeoutError) as exc:
-            self.__exit__(None, None, None)
-            where = ex.scheduler or "a local cluster"
-            raise DesignError(f"cannot reach {where}: {exc}") from None
-        try:
-            check_versions(self.client)
-        except BaseException:
-            self.__exit__(None, None, None)
-            raise
-        return self.client
-
-    def __exit__(self, *exc):
-        for thing in (self.client, self.cluster):
-            if thing is not None:
-                try:
-                    thing.close()
-                except Exception:   # closing after a failure must not hide it
-                    pass
-        return False
-
-
-def _worker_hash() -> str:
-    from warpfinger.study.design import source_hash as worker_source_hash
-
-    return worker_source_hash()
+def _connect(execution: Execution, stream):
+    """The study's Dask client (``warpfinger.run.cluster.connect``), errors as DesignError."""
+    return connect(execution.workers, execution.scheduler, dashboard=execution.dashboard,
+                   error=DesignError, here=_design.source_hash())
 
 
 def check_versions(client) -> None:
     """Refuse workers whose warpfinger source differs from the client's (one line)."""
-    here = _design.source_hash()
-    try:
-        hashes = client.run(_worker_hash)
-    except Exception as exc:   # a worker without warpfinger fails to import the function
-        client.close()
-        raise DesignError(f"the workers cannot run warpfinger ({type(exc).__name__}: {exc}): "
-                          "install the same warpfinger on every worker") from None
-    bad = {addr: h for addr, h in hashes.items() if h != here}
-    if bad:
-        addr, h = min(bad.items())
-        client.close()
-        raise DesignError(f"worker {addr} runs other warpfinger source (hash {h[:12]}, here "
-                          f"{here[:12]}; {len(bad)} of {len(hashes)} workers differ): install "
-                          "the same version on every worker")
+    _check_versions(client, _design.source_hash(), DesignError)
 
 
 def _dashboard(client) -> str | None:

@@ -21,7 +21,6 @@ Everything a report states is also in ``DIR/study.json`` (lengths in mm, angles 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import inspect
 import json
 import math
 from pathlib import Path
@@ -71,6 +70,7 @@ class StudyOptions:
         device: Warp device, or None for the scene's.
         overrides: Extra ``section.key=value`` scene overrides (after the quick ones).
         jobs: Cases simulated side by side (``simulate --jobs``), None for one per core.
+        scheduler: A running Dask cluster for the cases (``simulate --scheduler``).
         exports: Write the USD and rerun files.
         command: The command line, for the report.
     """
@@ -81,6 +81,7 @@ class StudyOptions:
     device: str | None = None
     overrides: tuple[str, ...] = ()
     jobs: int | None = None
+    scheduler: str | None = None
     exports: bool = True
     command: str = ""
 
@@ -153,8 +154,7 @@ def _simulate(scene, mesh, todo, run_dir: Path, options: StudyOptions, stream) -
 
     kwargs = dict(device=scene.solver.device, mesh=mesh, command=options.command,
                   stream=stream)
-    if "jobs" in inspect.signature(simulate).parameters:   # cases side by side
-        kwargs["jobs"] = options.jobs
+    kwargs["jobs"], kwargs["scheduler"] = options.jobs, options.scheduler
     simulate(scene, todo, run_dir, **kwargs)
 
 
