@@ -14,8 +14,9 @@ import pytest
 from warpfinger.cli import main
 from warpfinger.run.runs import load_run
 from warpfinger.study import design as design_module
-from warpfinger.study.design import (FAULT_ENV, DesignError, base_tables, latin_hypercube,
-                                     parse_vary)
+from warpfinger.scene import load_scene
+from warpfinger.study.design import (FAULT_ENV, DesignError, StudyOptions, base_tables, grid,
+                                     latin_hypercube, parse_vary, plan_designs)
 from warpfinger.study.design_cluster import check_versions
 
 # Coarse mesh (1,302 nodes), 2 levels of 0.025 s and a 0.03 s random schedule up to 10 kPa
@@ -209,6 +210,13 @@ def test_a_design_past_its_timeout_is_failed_and_the_study_goes_on(tmp_path):
     ("solver.kind=1:2:2", "a range needs a numeric key"),
     ("geometry=1,2", "unknown key"),
     ("pressure.random=1,2", "is a table"),
+    ("pressure.levels_kpa=4,10", "is an array in the scene"),
+    ("pressure.levels_kpa=[[4, 10], 5]", "one array per design"),
+    ("pressure.levels_kpa=[[4, 10], []]", "each array non-empty"),
+    ("pressure.levels_kpa=[[4, 10], [4, 10]]", "listed twice"),
+    ("pressure.levels_kpa=[[4, 10], [4, 10", "not a TOML array of arrays"),
+    ("pressure.levels_kpa=[[4, \"a\"]]", "holds numbers in the scene"),
+    ("geometry.wall_mm=[[1.5], [2]]", "not an array"),
 ])
 def test_bad_vary_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, vary, fragment):
     out = tmp_path / "o"
@@ -216,6 +224,17 @@ def test_bad_vary_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, var
     err = capsys.readouterr().err
     assert err.startswith("warpfinger: error:") and err.count("\n") == 1 and fragment in err
     assert not out.exists()
+
+
+def test_a_list_valued_key_takes_one_array_per_design():
+    _, _, text, base = base_tables("pneunet", [])
+    axis = parse_vary("pressure.levels_kpa=[[4, 10], [5.5, 12, 19]]", base)
+    assert axis.grid_values() == ([4, 10], [5.5, 12, 19])
+    designs = plan_designs(text, grid([axis]), StudyOptions())
+    assert [d.overrides[-1] for d in designs] == ["pressure.levels_kpa=[4, 10]",
+                                                  "pressure.levels_kpa=[5.5, 12, 19]"]
+    scene = load_scene("pneunet", list(designs[1].overrides))
+    assert scene.pressure.levels == pytest.approx([5.5e3, 12e3, 19e3])
 
 
 def test_latin_hypercube_puts_one_sample_in_every_stratum():

@@ -151,9 +151,10 @@ def _number(text: str, item: str) -> float:
 
 
 def parse_vary(text: str, base: dict) -> Axis:
-    """``KEY=V1,V2,...`` (a list) or ``KEY=LO:HI:N`` (N values, LO to HI inclusive; with a
-    Latin hypercube ``KEY=LO:HI``) into an :class:`Axis`, checked against the base scene
-    tables ``base``: the key must exist, numbers must stay numbers.
+    """``KEY=V1,V2,...`` (a list), ``KEY=LO:HI:N`` (N values, LO to HI inclusive; with a
+    Latin hypercube ``KEY=LO:HI``) or, for a list-valued key, ``KEY=[[...], [...]]`` (one
+    array per design) into an :class:`Axis`, checked against the base scene tables
+    ``base``: the key must exist, numbers must stay numbers, arrays arrays.
 
     Raises:
         DesignError: an unknown key, a malformed value, or an empty range.
@@ -162,6 +163,8 @@ def parse_vary(text: str, base: dict) -> Axis:
     key, spec = key.strip(), spec.strip()
     if not sep or not key or not spec:
         raise DesignError(f"--vary {text}: expected KEY=V1,V2,... or KEY=LO:HI:N")
+    if spec.startswith("["):
+        return _array_axis(text, key, spec, base)
     if ":" in spec:
         parts = [p.strip() for p in spec.split(":")]
         if len(parts) not in (2, 3):
@@ -191,6 +194,9 @@ def parse_vary(text: str, base: dict) -> Axis:
         return Axis(key=key, lo=lo, hi=hi, count=count, integer=integer)
     values = tuple(_parse_item(text, item) for item in spec.split(","))
     old = _check_key(text, key, base, values[0])
+    if isinstance(old, list):
+        raise DesignError(f"--vary {text}: '{key}' is an array in the scene; give one array "
+                          f"per design, {key}=[[...], [...]]")
     if old is not None and _is_number(old):
         bad = [v for v in values if not _is_number(v)]
         if bad:
@@ -199,6 +205,31 @@ def parse_vary(text: str, base: dict) -> Axis:
     if len({_toml(v) for v in values}) != len(values):
         raise DesignError(f"--vary {text}: a value is listed twice")
     return Axis(key=key, values=values)
+
+
+def _array_axis(text: str, key: str, spec: str, base: dict) -> Axis:
+    """``KEY=[[a, b], [c, d, e]]``: a list-valued key (levels, a gravity vector), one TOML
+    array per design."""
+    import tomllib
+
+    hint = f"a list-valued key takes one array per design, {key}=[[...], [...]]"
+    try:
+        values = tomllib.loads(f"v = {spec}")["v"]
+    except tomllib.TOMLDecodeError:
+        raise DesignError(f"--vary {text}: not a TOML array of arrays ({hint})") from None
+    if not values or not all(isinstance(v, list) and v for v in values):
+        raise DesignError(f"--vary {text}: {hint}, each array non-empty")
+    old = _check_key(text, key, base, values[0])
+    if old is not None and not isinstance(old, list):
+        raise DesignError(f"--vary {text}: '{key}' is {_fmt(old)} in the scene, not an array")
+    if old is not None and all(_is_number(v) for v in old):
+        bad = [x for v in values for x in v if not _is_number(x)]
+        if bad:
+            raise DesignError(f"--vary {text}: '{key}' holds numbers in the scene; "
+                              f"{_fmt(bad[0])} is not")
+    if len({_toml(v) for v in values}) != len(values):
+        raise DesignError(f"--vary {text}: a value is listed twice")
+    return Axis(key=key, values=tuple(values))
 
 
 def grid(axes: list[Axis]) -> list[dict]:

@@ -238,7 +238,7 @@ def _figure_effects(plt, ok, keys):
             means = [(pos[v], _mean([y for x, y in zip(xs, ys) if x == pos[v]])) for v in values]
             ax.plot([m[0] for m in means], [m[1] for m in means], style, label=f"k = {k}")
         if not numeric:
-            ax.set_xticks(list(pos.values()), [json.loads(v) for v in values])
+            ax.set_xticks(list(pos.values()), [str(json.loads(v)) for v in values])
         ax.set_xlabel(key)
         ax.set_ylabel("held-out R$^2$")
         ax.grid(alpha=0.3)
