@@ -192,3 +192,19 @@ def _alive(pid: int) -> bool:
     # A zombie has exited: only its table entry waits for a parent to reap it.
     stat = Path(f"/proc/{pid}/stat")
     return not (stat.exists() and stat.read_text().split(")")[-1].split()[0] == "Z")
+
+
+def test_progress_gives_the_time_left_from_the_rate_so_far():
+    """Time left = elapsed (1 - f) / f at fraction f of the work."""
+    import io
+
+    from warpfinger.run.progress import Progress
+
+    bar = Progress("case", 2.0, stream=io.StringIO())
+    bar.start = 0.0
+    assert bar.left(0.25, 30.0) == ", about 90 s left"
+    assert bar.left(0.5, 600.0) == ", about 10.0 min left"
+    assert bar.left(0.1, 1800.0) == ", about 4.5 h left"
+    assert bar.left(0.0, 5.0) == "" and bar.left(1.0, 5.0) == ""
+    bar.update(0.5)
+    assert "about" in bar.stream.getvalue() and "left" in bar.stream.getvalue()
