@@ -26,7 +26,8 @@ from warpfinger.kernels import fem_p2
 from warpfinger.fem.elements.p2 import TRIANGLE_RULE_DEGREE_4, TetP2, triangle6_shape
 from warpfinger.fem.model import build_model
 from warpfinger.fem.solvers.elastic import ElasticForces
-from warpfinger.fem.solvers.explicit import SimulationError, SolverExplicit, p2_element_dt
+from warpfinger.fem.solvers.explicit import (SimulationError, SolverExplicit, p2_element_dt,
+                                            rest_omega_max)
 from warpfinger.geometry.mesher import build_mesh
 from warpfinger.scene import load_scene
 
@@ -336,8 +337,16 @@ def test_stable_step_is_a_lower_bound_of_the_limit_and_runs_below_it():
     # P1 on the same grid 1.20 against its l / c estimate).
     assert estimate >= 0.5 * limit
     assert estimate == pytest.approx(np.min(p2_element_dt(model, model.bulk)), rel=4 * U32)
-    assert solver.stable_dt(model.state()) == pytest.approx(solver.cfl_safety * estimate,
+    # The step follows the bound times g = limit / bound at rest (Lanczos on the device
+    # forces, rounded down to 3 digits): at rest it is cfl_safety of the limit, to within
+    # the rounding (1e-3 of g, g near 2: 5e-4) and the device forces' difference from the
+    # float64 reference (1e-6).
+    g = solver.step_gain
+    assert g == pytest.approx(math.floor(1e3 * 2.0 / rest_omega_max(model, solver) / estimate)
+                              / 1e3, rel=1e-12)
+    assert solver.stable_dt(model.state()) == pytest.approx(solver.cfl_safety * g * estimate,
                                                             rel=1e-6)
+    assert limit * (1 - 1e-3) <= g * estimate <= limit * (1 + 1e-6)
 
     def amplitude_after(dt, steps=100):
         a, b, control = model.state(), model.state(), model.control()
@@ -352,6 +361,7 @@ def test_stable_step_is_a_lower_bound_of_the_limit_and_runs_below_it():
     # lambda + 1/lambda = 2 - (w dt)^2: bounded for w dt < 2, and at w dt = 2.1 |lambda| =
     # 1.88, 1.88^100 = 1e27; the top mode starts at 1e-7 m.
     assert amplitude_after(estimate) < 1e-5
+    assert amplitude_after(solver.stable_dt(model.state())) < 1e-5
     assert amplitude_after(0.95 * limit) < 1e-5
     assert not amplitude_after(1.05 * limit) < 1e-3   # grown, or no longer finite
 

@@ -33,7 +33,13 @@ eigenproblem on the host; max_e lambda_e bounds the assembled eigenvalue (Irons'
 eigenvalue theorem), so min_e dt_e is a lower bound of 2 / omega_max at rest (measured
 2 / omega_max = 1.9-2.1 times it; VALIDATION.md has no P2 rows yet).
 In a deformed state each dt_e follows the P1 estimate of its eight linear sub-tetrahedra
-(``kernels.fem_p2.p2_step_rate_kernel``, calibrated to dt_e at rest).
+(``kernels.fem_p2.p2_step_rate_kernel``, calibrated to dt_e at rest). The bound is safe but
+about half the limit, so ``stable_dt`` multiplies it by the measured ratio at rest,
+g = (2 / omega_max) / min_e dt_e (:func:`rest_omega_max`: Lanczos on central differences
+of the device forces, rounded down to 3 digits so that a last-bit difference in the force
+sums cannot change a step), and P2 runs at ``cfl_safety`` of the limit at rest as P1 does;
+deformed states keep g (the ratio measures the mesh's node valence against the element
+bound, not the load).
 """
 
 from __future__ import annotations
@@ -96,6 +102,7 @@ class SolverExplicit(Solver):
         self._monitor = wp.zeros(6, dtype=float, device=model.device)
         self._launch_cache: dict = {}
         self._p2_step = P2StepEstimate(model) if self.forces.quadratic else None
+        self._gain: float | None = None
 
     @property
     def domains(self):
@@ -170,10 +177,22 @@ class SolverExplicit(Solver):
         Raises:
             SimulationError: if no element has positive volume.
         """
-        dt = self.element_dt(state, self.model.bulk)
+        dt = self.element_dt(state, self.model.bulk) * self.step_gain
         for term in self.terms:
             dt = term.limit_dt(state, dt)
         return self.cfl_safety * dt
+
+    @property
+    def step_gain(self) -> float:
+        """g = (2 / omega_max) / min_e dt_e at rest for quadratic tets (module docstring),
+        measured at the first call; 1 for linear tets, whose estimate is the limit."""
+        if self._gain is None:
+            self._gain = 1.0
+            if self._p2_step is not None:
+                bound = self.element_dt(self.model.state(), self.model.bulk)
+                ratio = 2.0 / rest_omega_max(self.model, self) / bound
+                self._gain = max(1.0, math.floor(1e3 * ratio) / 1e3)
+        return self._gain
 
     def element_dt(self, state: State, bulk: float) -> float:
         """min_e dt_e [s] before any safety factor or term: ``kernels.fem.stable_dt_kernel``
@@ -191,7 +210,7 @@ class SolverExplicit(Solver):
         within a frame. The terms' bounds (the contact's Gershgorin bound queries the
         surface BVH, five times the cost of the element pass) are taken once a frame, at
         its start; the contact's margin (``dt_margin``) counts pairs about to touch."""
-        return self.cfl_safety * self.element_dt(state, self.model.bulk)
+        return self.cfl_safety * self.element_dt(state, self.model.bulk) * self.step_gain
 
     # --- relaxation ------------------------------------------------------------------------
 
@@ -205,6 +224,38 @@ class SolverExplicit(Solver):
         wp.launch(fem.residual_kernel, dim=m.node_count,
                   inputs=[state.particle_f, m.node_mass, m.fixed_mask, m.gravity],
                   outputs=[out], device=m.device)
+
+
+def rest_omega_max(model: Model, solver: SolverExplicit, tol: float = 1e-6) -> float:
+    """omega_max [rad/s] of M^-1 K at rest over the free nodes, K the stiffness of the
+    solver's own forces: Lanczos (``eigsh``, a fixed start vector, so the same number every
+    run) on central differences of ``solver.compute_forces`` with probes of 1e-6 m (strain
+    about 1e-3 on a 1 mm element: linear to 1e-6, and far above the float32 rounding of
+    the compensated positions). Matches power iteration on the float64 reference Hessian to
+    1e-6 (tests/test_p2_explicit.py)."""
+    from scipy.sparse.linalg import LinearOperator, eigsh
+
+    X = model.rest_positions_np
+    free = (model.fixed_mask_np == 0)[:, None]
+    s = 1.0 / np.sqrt(model.node_mass_np)[:, None]
+    state = model.state()
+    h = 1e-6
+
+    def mv(v):
+        u = s * (v.reshape(X.shape) * free)
+        n = np.max(np.abs(u))
+        if n == 0.0:
+            return np.zeros(X.size)
+        fs = []
+        for sign in (1.0, -1.0):
+            state.set_positions(X + sign * h * u / n)
+            fs.append(solver.compute_forces(state).numpy().astype(np.float64))
+        return (s * (-(fs[0] - fs[1]) / (2 * h) * n) * free).ravel()
+
+    op = LinearOperator((X.size, X.size), matvec=mv, dtype=np.float64)
+    start = (np.ones_like(X) * free).ravel()
+    lam = eigsh(op, k=1, which="LA", tol=tol, ncv=40, v0=start)[0][0]
+    return math.sqrt(lam)
 
 
 def p2_element_dt(model: Model, bulk: float, chunk: int = 2048) -> np.ndarray:
