@@ -15,6 +15,15 @@ the walls). Contact off up to 4 kPa, on at 10 kPa. Section "Quadratic tetrahedra
     python tools/validate_p2.py cantilever
     python tools/validate_p2.py infsup
     python tools/validate_p2.py finger --meshes 2:3:2 2:6:1 1:6:1 1:3:2 1:2:2
+
+``contact``: where Newton statics with contact is out of reach (the walls touch from about
+8 kPa; the P2 6 mm solve from 9 to 10 kPa stalls), the level case's dynamic run stands in
+for the quasi-static one: ``simulate --pressure-kpa 10 --duration-s 1`` (0.5 s ramp, then
+the 0.5 s hold, damping 20 /s: a transient decays by exp(-5) over the hold) on each mesh;
+u = tip(end of the hold) - settled tip, error |u - u_ref| / |u_ref| against the first
+folder. Section "Quadratic tetrahedra: finger at 10 kPa with contact".
+
+    python tools/validate_p2.py contact --runs runs/p2_3_2 runs/p2_6_1 --labels "P2 3/2" "P2 6/1"
 """
 
 from __future__ import annotations
@@ -281,6 +290,37 @@ def run_infsup(args) -> int:
     return 0
 
 
+def run_contact(args) -> int:
+    from warpfinger.run.runs import load_run, load_summary
+
+    rows = []
+    for folder, label in zip(args.runs, args.labels or args.runs):
+        [case] = [c for c in load_run(folder) if c.name == args.case]
+        summary = load_summary(folder)
+        tip = case["tip_m"][-1] - case["settled_tip_m"]
+        rows.append((label, summary["node_count"], summary["cases"][args.case]["steps"],
+                     summary["cases"][args.case].get("wall_s"), 1e3 * tip,
+                     float(case["time_s"][-1])))
+    ref = rows[0][4]
+    lines = [f"Command: `python tools/validate_p2.py contact --runs {' '.join(args.runs)}` "
+             f"({_machine()}); the runs: `warpfinger simulate pneunet --pressure-kpa 10 "
+             "--duration-s 1.0 --set mesh.order=2 --set mesh.min_layers=L --max-size-mm H` "
+             "(explicit, contact on, damping 20 /s: 0.5 s ramp to 10 kPa, then 0.5 s hold). "
+             "u = tip at the end of the hold - settled tip; error |u - u_ref| / |u_ref| "
+             "against the first row.", "",
+             "| mesh | nodes | steps | wall [s] | u [mm] | |u| [mm] | error |",
+             "|---|---|---|---|---|---|---|"]
+    for label, nodes, steps, wall, u, t in rows:
+        err = np.linalg.norm(u - ref) / np.linalg.norm(ref)
+        lines.append(f"| {label} | {nodes:,} | {steps:,} | "
+                     f"{'-' if wall is None else f'{wall:.0f}'} | "
+                     f"({u[0]:.3f}, {u[1]:.3f}, {u[2]:.3f}) | {np.linalg.norm(u):.3f} | "
+                     f"{100 * err:.2f} % |")
+    write_section("Quadratic tetrahedra: finger at 10 kPa with contact", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="what", required=True)
@@ -300,11 +340,15 @@ def main(argv=None) -> int:
                         "('' for nowhere)")
     f.add_argument("--cache", default="validate_p2_finger.json",
                    help="finished meshes are kept here and not rerun")
+    k = sub.add_parser("contact")
+    k.add_argument("--runs", nargs="+", required=True, help="simulate folders, reference first")
+    k.add_argument("--labels", nargs="*", default=None)
+    k.add_argument("--case", default="p10kPa")
     i = sub.add_parser("infsup")
     i.add_argument("--n", type=int, nargs="+", default=[2, 3, 4, 6])
     args = ap.parse_args(argv)
     return {"cantilever": run_cantilever, "finger": run_finger,
-            "infsup": run_infsup}[args.what](args)
+            "infsup": run_infsup, "contact": run_contact}[args.what](args)
 
 
 if __name__ == "__main__":

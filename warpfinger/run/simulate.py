@@ -461,7 +461,7 @@ def simulate(scene, cases: list[CaseSpec], out_dir, *, device: str = "cpu",
     return summary
 
 
-# --- cases side by side in worker processes ------------------------------------------------
+# --- cases side by side on Dask workers ---------------------------------------------------
 
 
 def _job_count(jobs: int | None, case_count: int) -> int:
