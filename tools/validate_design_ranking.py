@@ -1,18 +1,19 @@
-"""Does a design study's ranking hold on the reference mesh?
+"""Does a design study's ranking hold on a finer mesh?
 
 A design study ranks fingers by the held-out R^2 of their best sensor sets (docs/design.md).
 It is run on a cheap mesh; this tool takes the best and the worst design of such a study
 (by the held-out R^2 at the largest sensor count, the study's best.json criterion), reads
-the same two designs rerun on the reference configuration (P2 at 3 mm with two elements
-through the walls, VALIDATION.md "Quadratic tetrahedra: finger"), and reports, per k,
-both designs' held-out R^2 and reach on both meshes and whether their order holds.
+the same two designs rerun on a finer configuration (the reference, P2 at 3 mm with two
+elements through the walls, or P2 at 3 mm with one, which is within 1.0-1.6 % of it:
+VALIDATION.md "Quadratic tetrahedra: finger"), and reports, per k, both designs' held-out
+R^2 and reach on both meshes and whether their order holds.
 
     python tools/validate_design_ranking.py --study runs/design_wall_bottom \\
-        --reference runs/ref_best runs/ref_worst
+        --finer runs/fine_best runs/fine_worst
 
-Each reference folder is a ``warpfinger design`` run of one design (the same --vary
-values, schedules and sensors as the study, with the reference mesh keys set).
-Writes the VALIDATION.md section "Design ranking on the reference mesh".
+Each finer folder is a ``warpfinger design`` run of one design (the same --vary
+values, schedules and sensors as the study, with the finer mesh keys set).
+Writes the VALIDATION.md section "Design ranking on a finer mesh".
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ from pathlib import Path
 
 import validation_md
 
-SECTION = "Design ranking on the reference mesh"
+SECTION = "Design ranking on a finer mesh"
 
 
 def records(folder: Path) -> list[dict]:
@@ -54,8 +55,8 @@ def _reach(r: dict) -> float:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--study", type=Path, required=True, help="the study on the cheap mesh")
-    ap.add_argument("--reference", type=Path, nargs="+", required=True,
-                    help="design folders of the same designs on the reference mesh")
+    ap.add_argument("--finer", type=Path, nargs="+", required=True,
+                    help="design folders of the same designs on the finer mesh")
     ap.add_argument("--command", default="", help="the commands that made the folders")
     args = ap.parse_args(argv)
 
@@ -63,11 +64,11 @@ def main(argv=None) -> int:
     kmax = max(r["metrics"]["max_k"] for r in study)
     ranked = sorted(study, key=lambda r: (_r2(r, kmax) is None, -(_r2(r, kmax) or 0.0)))
     best, worst = ranked[0], ranked[-1]
-    ref = {_key(r["values"]): r for folder in args.reference for r in records(folder)}
+    ref = {_key(r["values"]): r for folder in args.finer for r in records(folder)}
     missing = [d["id"] for d in (best, worst) if _key(d["values"]) not in ref]
     if missing:
-        raise SystemExit(f"no reference run of {', '.join(missing)}: rerun them with the "
-                         "reference mesh keys")
+        raise SystemExit(f"no finer run of {', '.join(missing)}: rerun them with the "
+                         "finer mesh keys")
     rb, rw = ref[_key(best["values"])], ref[_key(worst["values"])]
     keys = list(best["values"])
 
@@ -76,15 +77,15 @@ def main(argv=None) -> int:
 
     lines = [
         "Command: `python tools/validate_design_ranking.py --study "
-        f"{args.study} --reference {' '.join(map(str, args.reference))}`"
+        f"{args.study} --finer {' '.join(map(str, args.finer))}`"
         + (f"; the runs: {args.command}" if args.command else "") + ".",
         "",
         f"The study on {best['metrics']['node_count']:,} nodes ranks {len(study)} designs by "
         f"the held-out R^2 at k = {kmax} (worst of tip x and z on the random schedule). Its "
         f"best ({best['id']}: {label(best)}) and worst ({worst['id']}: {label(worst)}) rerun "
-        f"on the reference mesh ({rb['metrics']['node_count']:,} nodes), same schedules "
+        f"on the finer mesh ({rb['metrics']['node_count']:,} nodes), same schedules "
         "and sensors:", "",
-        "| k | best, study | worst, study | best, reference | worst, reference | order holds |",
+        "| k | best, study | worst, study | best, finer | worst, finer | order holds |",
         "|---|---|---|---|---|---|"]
     held = []
     for k in range(1, kmax + 1):
@@ -95,7 +96,7 @@ def main(argv=None) -> int:
         held.append(same)
         lines.append(f"| {k} | {vals[0]:.3f} | {vals[1]:.3f} | {vals[2]:.3f} | {vals[3]:.3f} | "
                      f"{'yes' if same else 'no'} |")
-    lines += ["", "| design | reach, study [mm] | reach, reference [mm] | change |",
+    lines += ["", "| design | reach, study [mm] | reach, finer [mm] | change |",
               "|---|---|---|---|"]
     for name, a, b in (("best", best, rb), ("worst", worst, rw)):
         lines.append(f"| {name} ({label(a)}) | {_reach(a):.2f} | {_reach(b):.2f} | "
