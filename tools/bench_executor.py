@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     from warpfinger.warp_runtime import init_warp
 
     init_warp()
-    levels = list(np.linspace(2.0, 8.0, args.cases))
+    levels = [float(v) for v in np.linspace(2.0, 8.0, args.cases)]
     scene = load_scene("pneunet", [f"mesh.max_size_mm={args.max_size_mm}",
                                    f"pressure.levels_kpa={levels!r}"])
     cases = plan_cases(scene)
