@@ -1,7 +1,8 @@
 """The explicit solver's calibrated P2 step against the element bound alone, on the finger.
 
-``SolverExplicit.stable_dt`` multiplies the quadratic element bound by g = (2 / omega_max)
-/ bound measured at rest (warpfinger/fem/solvers/explicit.py). g is measured at rest and
+``SolverExplicit.stable_dt`` multiplies the quadratic element bound (carried to the
+current shape through F at the quadrature points) by g = (2 / omega_max) / bound measured
+at rest (warpfinger/fem/solvers/explicit.py). g is measured at rest and
 kept as the finger inflates and its walls touch; this runs the same level cases with g
 (the default) and with g = 1 (the bound alone, about half the step), from one settle, and
 reports steps, wall time and the largest tip difference over the frames, relative to the
@@ -65,11 +66,24 @@ def main(argv=None) -> int:
                 raise result["failure"]
             out[label] = (result, wall)
         runner.solver._gain = gain
+        # The step against the true limit where the load peaks (the state the case wrote).
+        from warpfinger.fem.solvers.explicit import rest_omega_max
+
+        arr = out["calibrated"][0]["arrays"]
+        k = int(np.argmax(arr["pressure_pa"]))
+        state = runner.model.state()
+        state.set_positions(arr["node_points_m"][k].astype(np.float64))
+        control = runner.model.control()
+        control.set_pressure(float(arr["pressure_pa"][k]))
+        est = runner.solver.element_dt(state, runner.model.bulk) * gain
+        limit = 2.0 / rest_omega_max(runner.model, runner.solver, 1e-4,
+                                     arr["node_points_m"][k], control)
         a, b = out["bound"][0]["arrays"], out["calibrated"][0]["arrays"]
         peak = np.linalg.norm(a["tip_m"] - a["settled_tip_m"], axis=1).max()
         diff = np.linalg.norm(b["tip_m"] - a["tip_m"], axis=1).max() / peak
         rows.append((spec.name, out["bound"][0]["stats"]["steps"], out["bound"][1],
-                     out["calibrated"][0]["stats"]["steps"], out["calibrated"][1], peak, diff))
+                     out["calibrated"][0]["stats"]["steps"], out["calibrated"][1], peak, diff,
+                     est, limit))
         print(rows[-1], flush=True)
     machine = (f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}; load "
                f"average at the end {os.getloadavg()[0]:.2f}")
@@ -80,12 +94,17 @@ def main(argv=None) -> int:
         f"walls ({runner.model.node_count:,} nodes), contact on, explicit solver; pressurise "
         f"{args.ramp_s:g} s / hold {args.hold_s:g} s / release {args.release_s:g} s from one "
         f"settle. g = (2 / omega_max) / bound at rest = {gain:.3f}. Difference = max over "
-        "frames |tip_calibrated - tip_bound| / peak |tip_bound - settled|.", "",
+        "frames |tip_calibrated - tip_bound| / peak |tip_bound - settled|. At the frame of "
+        "peak pressure: the calibrated estimate g x bound (before cfl_safety and the contact "
+        "term's limit) against the true limit 2 / omega_max there (Lanczos on central "
+        "differences of the forces, contact included).", "",
         "| case | steps, bound | wall, bound [s] | steps, calibrated | wall, calibrated [s] | "
-        "peak tip motion [mm] | difference |", "|---|---|---|---|---|---|---|"]
-    for name, sb, wb, sc, wc, peak, diff in rows:
+        "peak tip motion [mm] | difference | estimate at peak [us] | limit at peak [us] | "
+        "estimate / limit |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for name, sb, wb, sc, wc, peak, diff, est, limit in rows:
         lines.append(f"| {name} | {sb:,} | {wb:.1f} | {sc:,} | {wc:.1f} | {1e3 * peak:.2f} | "
-                     f"{100 * diff:.3f} % |")
+                     f"{100 * diff:.3f} % | {1e6 * est:.2f} | {1e6 * limit:.2f} | "
+                     f"{est / limit:.2f} |")
     lines.append("")
     validation_md.write_section(SECTION, "\n" + "\n".join(lines))
     print("\n".join(lines))
