@@ -70,11 +70,12 @@ def main(argv=None) -> int:
         from warpfinger.fem.solvers.explicit import rest_omega_max
 
         arr = out["calibrated"][0]["arrays"]
-        k = int(np.argmax(arr["pressure_pa"]))
+        pressure = np.asarray(arr["pressure_pa"]).reshape(len(arr["time_s"]), -1)
+        k = int(np.argmax(pressure.max(axis=1)))
         state = runner.model.state()
         state.set_positions(arr["node_points_m"][k].astype(np.float64))
         control = runner.model.control()
-        control.set_pressure(float(arr["pressure_pa"][k]))
+        control.set_pressure(pressure[k])
         est = runner.solver.element_dt(state, runner.model.bulk) * gain
         limit = 2.0 / rest_omega_max(runner.model, runner.solver, 1e-4,
                                      arr["node_points_m"][k], control)
