@@ -50,30 +50,10 @@ def best_ms(fn, n=300, repeats=3):
 
 
 def omega_max(model, solver):
-    """omega_max [rad/s] of M^-1 K at rest from forward differences of the device forces."""
-    from scipy.sparse.linalg import LinearOperator, eigsh
+    """omega_max [rad/s] of M^-1 K at rest from central differences of the device forces."""
+    from warpfinger.fem.solvers.explicit import rest_omega_max
 
-    X = model.rest_positions_np
-    free = (model.fixed_mask_np == 0)[:, None]
-    s = 1.0 / np.sqrt(model.node_mass_np)[:, None]
-    state = model.state()
-    h = 1e-6  # [m] largest node displacement of a probe: strain ~1e-3, linear to ~1e-6
-
-    def mv(v):
-        u = s * (v.reshape(X.shape) * free)
-        n = np.max(np.abs(u))
-        if n == 0.0:
-            return np.zeros(X.size)
-        fs = []
-        for sign in (1.0, -1.0):
-            state.set_positions(X + sign * h * u / n)
-            fs.append(solver.compute_forces(state).numpy().astype(np.float64))
-        Ku = -(fs[0] - fs[1]) / (2 * h) * n
-        return (s * Ku * free).ravel()
-
-    op = LinearOperator((X.size, X.size), matvec=mv, dtype=np.float64)
-    lam = eigsh(op, k=1, which="LA", tol=1e-6, ncv=40)[0][0]
-    return math.sqrt(lam)
+    return rest_omega_max(model, solver)
 
 
 def growth(model, solver, dt, steps=2000, seed=0):
