@@ -25,10 +25,9 @@ gradient of the energy as evaluated (dF/dx_0 = -sum_{a >= 1} G_a).
   the host term's form, ``fem.terms.pressure_curved``). It needs only edge vectors, so it
   is free of the float32 cancellation of absolute positions.
 
-Also: the deviatoric energy per element (``p2_energy_kernel``), the current-state step from
-the deformation at its quadrature points (``p2_qp_step_rate_kernel``,
-``solvers.explicit.P2StepEstimate``) and the quadrature-point inversion check
-(``p2_check_kernel``).
+Also: the deviatoric energy per element (``p2_energy_kernel``), the current-state step of
+the eight linear sub-tets (``p2_step_rate_kernel``, ``solvers.explicit.P2StepEstimate``) and
+the quadrature-point inversion check (``p2_check_kernel``).
 
 Precision: float32, as ``kernels/fem.py``. Loops over the ten nodes stay loops
 (``max_unroll = 1``; unrolled they compiled in 4.4 s instead of 3.0 s and ran no faster on
@@ -234,37 +233,12 @@ def p2_energy_kernel(
                  + weights[q0 + 3] * yeoh_dev_energy(F3, c10, c20, c30))
 
 
-@wp.func
-def qp_rate(F: wp.mat33, g2: float, c10: float, c20: float, c30: float, bulk: float,
-            density: float) -> float:
-    """g2 [(c / sigma_min(F))^2 + W'' |dI1b/dF|^2 / rho] at one point [1/s^2]; 0 where
-    det F <= 0 (``check`` reports inversions)."""
-    if wp.determinant(F) <= 0.0:
-        return 0.0
-    Q, d = wp.eig3(wp.transpose(F) * F)
-    s2 = wp.min(wp.min(d[0], d[1]), d[2])
-    if s2 <= 0.0:
-        return 0.0
-    mu = yeoh_shear_tangent(F, c10, c20, c30)
-    c2 = (bulk + (4.0 / 3.0) * mu) / density
-    return g2 * (c2 / s2 + yeoh_gradient_modulus(F, c20, c30) / density)
-
-
-@wp.func
-def qp_g2(grads: wp.array(dtype=wp.vec3), base: int) -> float:
-    """max_a |G_eqa|^2 at one point [1/m^2]: the rest element's inverse length squared."""
-    g2 = float(0.0)
-    for a in range(NODES):
-        g2 = wp.max(g2, wp.length_sq(grads[base + a]))
-    return g2
-
-
 @wp.kernel
-def p2_qp_step_rate_kernel(
+def p2_step_rate_kernel(
     x: wp.array(dtype=wp.vec3),
-    x_lo: wp.array(dtype=wp.vec3),
     tets: wp.array2d(dtype=wp.int32),
-    grads: wp.array(dtype=wp.vec3),
+    sub_tets: wp.array2d(dtype=wp.int32),
+    sub_dm_inv: wp.array(dtype=wp.mat33),
     kappa: wp.array(dtype=float),
     c10: float,
     c20: float,
@@ -274,28 +248,43 @@ def p2_qp_step_rate_kernel(
     rate2: wp.array(dtype=float),
     dt_min: wp.array(dtype=float),
 ):
-    """Current-state step of element e from the deformation at its 4 points [s].
+    """Current-state step of element e from its eight linear sub-tetrahedra [s].
 
-    rate2[e] = max over the points q of ``qp_rate``: the dilatational wave speed with the
-    Yeoh tangent shear modulus over the element's current shortest length, that is its rest
-    length (1 / max_a |G_eqa|) times sigma_min(F_eq), the smallest stretch at the point, and
-    the rank-one W'' part of the tangent; dt_min[0] = min_e sqrt(kappa[e] / rate2[e]), kappa_e
-    calibrated at rest so that this is the element eigenvalue bound there. Through F the
-    estimate sees the stretch and stiffening a quadratic element feels, not the shapes of
-    its linear sub-tets (which flatten as the element curves while its stiffness does not
-    follow: 1.3 against 12.8 us true limit on the 6 mm finger at 10 kPa). ``dt_min`` must
-    hold a large value on entry.
+    rate2[e] = max over sub-tets s of r_s = (c_s / l_s)^2 + W'' |g|^2 grad2_s / rho, the
+    quantity of ``fem.stable_dt_kernel`` for the sub-tet (current smallest altitude l_s,
+    dilatational speed with the Yeoh tangent shear modulus, rank-one W'' part over the rest
+    gradients ``sub_dm_inv[8 e + s]``); dt_min[0] = min_e sqrt(kappa[e] / rate2[e]), kappa_e
+    calibrated at rest so that this is the element eigenvalue bound 2 / sqrt(lambda_max)
+    there. ``sub_tets`` (8, 4): local node indices (``p2.SUB_TETS``). A degenerate or
+    inverted sub-tet is skipped (``check`` reports inversions); ``dt_min`` must hold a large
+    value on entry.
     """
     e = wp.tid()
-    F0, F1, F2, F3 = element_F(x, x_lo, tets, grads, e)
-    base = e * 4 * NODES
-    worst = qp_rate(F0, qp_g2(grads, base), c10, c20, c30, bulk, density)
-    worst = wp.max(worst, qp_rate(F1, qp_g2(grads, base + NODES), c10, c20, c30, bulk,
-                                  density))
-    worst = wp.max(worst, qp_rate(F2, qp_g2(grads, base + 2 * NODES), c10, c20, c30, bulk,
-                                  density))
-    worst = wp.max(worst, qp_rate(F3, qp_g2(grads, base + 3 * NODES), c10, c20, c30, bulk,
-                                  density))
+    worst = float(0.0)
+    for s in range(8):
+        i = tets[e, sub_tets[s, 0]]
+        x0 = x[i]
+        e1 = x[tets[e, sub_tets[s, 1]]] - x0
+        e2 = x[tets[e, sub_tets[s, 2]]] - x0
+        e3 = x[tets[e, sub_tets[s, 3]]] - x0
+        Ds = wp.matrix_from_cols(e1, e2, e3)
+        v6 = wp.determinant(Ds)
+        area2 = wp.max(wp.max(wp.length(wp.cross(e1, e2)), wp.length(wp.cross(e2, e3))),
+                       wp.max(wp.length(wp.cross(e3, e1)),
+                              wp.length(wp.cross(e2 - e1, e3 - e1))))
+        if v6 > 0.0 and area2 > 0.0:
+            B = sub_dm_inv[e * 8 + s]
+            F = Ds * B
+            mu = yeoh_shear_tangent(F, c10, c20, c30)
+            c2 = (bulk + (4.0 / 3.0) * mu) / density
+            l = v6 / area2
+            r1 = wp.vec3(B[0, 0], B[0, 1], B[0, 2])
+            r2 = wp.vec3(B[1, 0], B[1, 1], B[1, 2])
+            r3 = wp.vec3(B[2, 0], B[2, 1], B[2, 2])
+            grad2 = wp.max(wp.max(wp.dot(r1, r1), wp.dot(r2, r2)),
+                           wp.max(wp.dot(r3, r3), wp.length_sq(r1 + r2 + r3)))
+            r = c2 / (l * l) + yeoh_gradient_modulus(F, c20, c30) * grad2 / density
+            worst = wp.max(worst, r)
     rate2[e] = worst
     if worst > 0.0:
         wp.atomic_min(dt_min, 0, wp.sqrt(kappa[e] / worst))

@@ -1,8 +1,8 @@
 """The explicit solver's calibrated P2 step against the element bound alone, on the finger.
 
 ``SolverExplicit.stable_dt`` multiplies the quadratic element bound (carried to the
-current shape through F at the quadrature points) by g = (2 / omega_max) / bound measured
-at rest (warpfinger/fem/solvers/explicit.py). g is measured at rest and
+current shape through the linear sub-tets) by g = (2 / omega_max) / bound measured at rest
+(warpfinger/fem/solvers/explicit.py). g is measured at rest and
 kept as the finger inflates and its walls touch; this runs the same level cases with g
 (the default) and with g = 1 (the bound alone, about half the step), from one settle, and
 reports steps, wall time and the largest tip difference over the frames, relative to the

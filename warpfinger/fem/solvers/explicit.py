@@ -32,9 +32,8 @@ linearised stiffness at rest (small-strain deviatoric part with mu0 = 2 C10 unde
 eigenproblem on the host; max_e lambda_e bounds the assembled eigenvalue (Irons' element
 eigenvalue theorem), so min_e dt_e is a lower bound of 2 / omega_max at rest (measured
 2 / omega_max = 1.9-2.1 times it; VALIDATION.md has no P2 rows yet).
-In a deformed state each dt_e follows the deformation at its quadrature points: its rest
-length times the smallest stretch sigma_min(F_q) and the Yeoh tangent there
-(``kernels.fem_p2.p2_qp_step_rate_kernel``, calibrated to dt_e at rest). The bound is safe but
+In a deformed state each dt_e follows the P1 estimate of its eight linear sub-tetrahedra
+(``kernels.fem_p2.p2_step_rate_kernel``, calibrated to dt_e at rest). The bound is safe but
 about half the limit, so ``stable_dt`` multiplies it by the measured ratio at rest,
 g = (2 / omega_max) / min_e dt_e (:func:`rest_omega_max`: Lanczos on central differences
 of the device forces, rounded down to 3 digits so that a last-bit difference in the force
@@ -304,31 +303,38 @@ def p2_element_dt(model: Model, bulk: float, chunk: int = 2048) -> np.ndarray:
 
 class P2StepEstimate:
     """Stable-step estimate of quadratic tets: the element eigenvalue bound at rest
-    (:func:`p2_element_dt`), carried to the current state through F at the element's
-    quadrature points.
+    (:func:`p2_element_dt`), carried to the current state by the sub-tet P1 estimate.
 
-    dt_e(x) = sqrt(kappa_e / r_e(x)), r_e the largest point rate
-    max_a |G_a|^2 [(c / sigma_min(F))^2 + W'' |g|^2 / rho] (``fem_p2.p2_qp_step_rate_kernel``)
-    and kappa_e = dt_e(rest)^2 r_e(rest), so that it is the eigenvalue bound at rest and
-    scales as the element's shortest current length and tangent stiffness do when it
-    stretches, flattens or stiffens. One calibration (host eigenproblems, then one launch)
-    per bulk modulus asked for.
+    dt_e(x) = sqrt(kappa_e / r_e(x)), r_e the largest P1 rate (c / l)^2 + W''|g|^2 / (rho h^2)
+    over the element's eight linear sub-tets (``fem_p2.p2_step_rate_kernel``) and
+    kappa_e = dt_e(rest)^2 r_e(rest), so that it is the eigenvalue bound at rest and scales
+    as the P1 estimate when elements stretch, flatten or stiffen. One calibration (host
+    eigenproblems, then one launch) per bulk modulus asked for.
     """
 
     def __init__(self, model: Model):
+        from warpfinger.fem.elements.p2 import SUB_TETS
+
         self.model = model
         d = model.device
+        X = model.rest_positions_np[model.mesh.tets[:, SUB_TETS]]  # (E, 8, 4, 3)
+        dm = np.swapaxes(X[:, :, 1:] - X[:, :, :1], 2, 3)
+        ok = np.linalg.det(dm) > 0
+        inv = np.zeros_like(dm)
+        inv[ok] = np.linalg.inv(dm[ok])
+        self.sub_tets = wp.array(SUB_TETS.astype(np.int32), dtype=wp.int32, device=d)
+        self.sub_dm_inv = wp.array(inv.reshape(-1, 3, 3).astype(np.float32), dtype=wp.mat33,
+                                   device=d)
         self.rate2 = wp.zeros(model.tet_count, dtype=float, device=d)
         self.dt_min = wp.zeros(1, dtype=float, device=d)
-        self._zero_lo = wp.zeros(model.node_count, dtype=wp.vec3, device=d)
         self._kappa: dict[float, wp.array] = {}
 
-    def _launch(self, x: wp.array, x_lo: wp.array, kappa: wp.array, bulk: float) -> float:
+    def _launch(self, x: wp.array, kappa: wp.array, bulk: float) -> float:
         m = self.model
         self.dt_min.fill_(np.inf)
-        wp.launch(fem_p2.p2_qp_step_rate_kernel, dim=m.tet_count,
-                  inputs=[x, x_lo, m.tet_indices, m.qp_gradients, kappa, m.c10, m.c20,
-                          m.c30, bulk, m.density],
+        wp.launch(fem_p2.p2_step_rate_kernel, dim=m.tet_count,
+                  inputs=[x, m.tet_indices, self.sub_tets, self.sub_dm_inv, kappa, m.c10,
+                          m.c20, m.c30, bulk, m.density],
                   outputs=[self.rate2, self.dt_min], device=m.device)
         return float(self.dt_min.numpy()[0])
 
@@ -338,7 +344,7 @@ class P2StepEstimate:
         if bulk not in self._kappa:
             m = self.model
             ones = wp.full(m.tet_count, 1.0, dtype=float, device=m.device)
-            self._launch(m.rest_positions, self._zero_lo, ones, bulk)
+            self._launch(m.rest_positions, ones, bulk)
             r = self.rate2.numpy().astype(np.float64)
             k = p2_element_dt(m, bulk) ** 2 * r
             self._kappa[bulk] = wp.array(k.astype(np.float32), dtype=float, device=m.device)
@@ -350,7 +356,7 @@ class P2StepEstimate:
         Raises:
             SimulationError: if no element has positive volume.
         """
-        dt = self._launch(state.particle_q, state.particle_q_lo, self.kappa(bulk), bulk)
+        dt = self._launch(state.particle_q, self.kappa(bulk), bulk)
         if not math.isfinite(dt):
             raise SimulationError("no element with positive volume: cannot estimate a time "
                                   "step", step=0, time=0.0)
