@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 import scipy.sparse as sp
 import validation_md
-import warp as wp
 
 from warpfinger.fem.contact import ContactPenalty
 from warpfinger.fem.model import build_model

@@ -20,7 +20,6 @@ import sys
 import time
 
 import numpy as np
-import warp as wp
 
 import validation_md
 

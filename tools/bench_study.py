@@ -23,7 +23,6 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
-import warp as wp
 
 import validation_md
 

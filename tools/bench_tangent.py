@@ -9,7 +9,6 @@ import argparse
 import time
 
 import numpy as np
-import warp as wp
 
 from warpfinger.fem.contact import ContactPenalty
 from warpfinger.fem.model import build_model

@@ -37,7 +37,6 @@ import sys
 import tomllib
 
 import numpy as np
-import warp as wp
 
 import validation_md
 from bench_study import deepest_pass_through, min_volume_ratio

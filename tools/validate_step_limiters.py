@@ -31,7 +31,6 @@ import sys
 import tomllib
 
 import numpy as np
-import warp as wp
 
 import validation_md
 

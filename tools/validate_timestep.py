@@ -35,7 +35,6 @@ import tomllib
 
 import numpy as np
 import scipy.sparse.linalg as sla
-import warp as wp
 
 import validation_md
 

@@ -213,7 +213,6 @@ def main(argv=None) -> int:
     p.add_argument("--section", default="XPBD solver: finger tip against the explicit solver",
                    help="VALIDATION.md section of the finger part")
     args = p.parse_args(argv)
-    import warp as wp
 
     from warpfinger.warp_runtime import init_warp
 
