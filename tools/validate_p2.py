@@ -162,10 +162,11 @@ def finger(order: int, h_mm: float, layers: int, off_kpa, on_kpa, log,
     through ``off_kpa``, then contact on from there through ``on_kpa``. The switch is
     exact while no facing walls are within the contact thickness (the smallest gap
     opening there is recorded)."""
-    scene = load_scene("pneunet", [f"mesh.max_size_mm={h_mm}", f"mesh.min_layers={layers}",
+    axes = [float(v) for v in str(h_mm).split("x")]   # "6x3x3": x, y, z spacings [mm]
+    scene = load_scene("pneunet", [f"mesh.max_size_mm={max(axes)}", f"mesh.min_layers={layers}",
                                    f"mesh.order={order}",
                                    f'solver.pressure_mass="{mass}"', 'solver.kind="implicit"'])
-    mesh = build_mesh(scene)
+    mesh = build_mesh(scene, max_size=[a * 1e-3 for a in axes] if len(axes) == 3 else None)
     model = build_model(scene, mesh)
     probes = make_probes(scene, mesh)
     pairs = gap_pairs(scene.geometry, mesh.points)
@@ -213,7 +214,7 @@ def run_finger(args) -> int:
     for spec in args.meshes:
         order, h, layers, *mass = spec.split(":")
         if spec not in done:
-            done[spec] = finger(int(order), float(h), int(layers), args.off_kpa, args.on_kpa,
+            done[spec] = finger(int(order), h, int(layers), args.off_kpa, args.on_kpa,
                                 log, *mass)
             cache.write_text(json.dumps(done))   # finished meshes survive an interrupt
     ref_spec = args.meshes[0]
@@ -328,8 +329,9 @@ def main(argv=None) -> int:
     c.add_argument("--nu", type=float, nargs="+", default=[0.3, 0.49, 0.499])
     f = sub.add_parser("finger")
     f.add_argument("--meshes", nargs="+", default=["2:3:2", "2:6:1", "2:6:1:lumped", "1:6:1", "1:3:2", "1:2:2"],
-                   help="order:grid_mm:layers[:lumped|consistent] (P2's pressure mass, default "
-                        "consistent), the reference first")
+                   help="order:grid_mm:layers[:lumped|consistent] (grid_mm one spacing or "
+                        "x, y, z ones as 6x3x3; P2's pressure mass, default consistent), the "
+                        "reference first")
     f.add_argument("--off-kpa", type=float, nargs="+", default=[2.0, 4.0])
     f.add_argument("--on-kpa", type=float, nargs="*", default=[6.0, 8.0, 9.0, 10.0],
                    help="contact-on pressures after the contact-off ones (none: stop there)")

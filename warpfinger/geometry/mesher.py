@@ -29,10 +29,12 @@ _KUHN = np.array([[0, 1, 3, 7], [0, 1, 5, 7], [0, 2, 3, 7],
                   [0, 2, 6, 7], [0, 4, 5, 7], [0, 4, 6, 7]], dtype=np.int64)
 
 
-def grid_axes(breaks, max_size: float, min_layers: int) -> list[np.ndarray]:
-    """Node coordinates per axis [m]: each break interval cut into equal cells."""
+def grid_axes(breaks, max_size, min_layers: int) -> list[np.ndarray]:
+    """Node coordinates per axis [m]: each break interval cut into equal cells no longer
+    than ``max_size`` [m] (one spacing, or one per axis x, y, z)."""
+    sizes = np.broadcast_to(np.asarray(max_size, dtype=float), (3,))
     axes = []
-    for b in breaks:
+    for b, max_size in zip(breaks, sizes):
         pieces = []
         for lo, hi in zip(b[:-1], b[1:]):
             cells = max(math.ceil((hi - lo) / max_size - 1e-9), min_layers)
@@ -59,7 +61,7 @@ def mesh_solid(solid: BoxSolid, *, max_size: float, min_layers: int,
 
     Args:
         solid: The solid and its grid breakpoints.
-        max_size: Largest grid spacing [m].
+        max_size: Largest grid spacing [m], or one per axis (x, y, z).
         min_layers: Least number of cells across any break interval (and so any wall).
         clamp: A callable ``points (V, 3) -> bool mask`` of fixed nodes, or None.
 
@@ -108,7 +110,7 @@ def build_mesh(scene, *, max_size: float | None = None) -> TetMesh:
 
     Args:
         scene: A :class:`warpfinger.scene.Scene`.
-        max_size: Grid spacing [m] instead of the scene's ``[mesh] max_size_mm``.
+        max_size: Grid spacing [m] instead of the scene's ``[mesh] max_size_mm`` (or one per axis).
     """
     from warpfinger.geometry.boxes import beam_solid, pneunet_solid, with_x_planes
     from warpfinger.geometry.mesh_import import import_mesh
