@@ -222,7 +222,8 @@ def run_finger(args) -> int:
     lines = [f"Command: `python tools/validate_p2.py finger --meshes {' '.join(args.meshes)}` "
              f"({_machine()}). Quasi-static (Newton, tolerance 1e-6), the default finger "
              "geometry; u(p) = tip(p) - tip(0), the motion pressure makes after the gravity "
-             "settle. P2: consistent pressure mass unless marked lumped. Error = |u - u_ref| / "
+             "settle. P2: consistent pressure mass unless marked lumped. A grid 6x3x3 has its x, "
+             "y and z spacings apart. Error = |u - u_ref| / "
              f"|u_ref| against the reference P{r_order} at {r_h} mm with {r_layers} elements "
              "through the walls (first row). Contact off up to "
              f"{args.off_kpa[-1]:g} kPa, then on (from that state) through the higher "
@@ -349,6 +350,9 @@ def main(argv=None) -> int:
     i = sub.add_parser("infsup")
     i.add_argument("--n", type=int, nargs="+", default=[2, 3, 4, 6])
     args = ap.parse_args(argv)
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     return {"cantilever": run_cantilever, "finger": run_finger,
             "infsup": run_infsup, "contact": run_contact}[args.what](args)
 
