@@ -219,7 +219,10 @@ def run_finger(args) -> int:
             cache.write_text(json.dumps(done))   # finished meshes survive an interrupt
     ref_spec = args.meshes[0]
     r_order, r_h, r_layers, *_ = ref_spec.split(":")
-    lines = [f"Command: `python tools/validate_p2.py finger --meshes {' '.join(args.meshes)}` "
+    lines = [f"Command: `python tools/validate_p2.py finger --meshes {' '.join(args.meshes)} "
+             f"--off-kpa {' '.join(f'{p:g}' for p in args.off_kpa)} --on-kpa "
+             f"{' '.join(f'{p:g}' for p in args.on_kpa)} --report-kpa "
+             f"{' '.join(f'{p:g}' for p in args.report_kpa)}` "
              f"({_machine()}). Quasi-static (Newton, tolerance 1e-6), the default finger "
              "geometry; u(p) = tip(p) - tip(0), the motion pressure makes after the gravity "
              "settle. P2: consistent pressure mass unless marked lumped. A grid 6x3x3 has its x, "
