@@ -3,17 +3,23 @@
 Energy
 ------
 Every boundary vertex s (position x_s) is kept at least the contact thickness delta
-[m] away from every boundary triangle t it may touch. With d_s the distance from x_s
-to the nearest such triangle, the contact energy is
+[m] away from every boundary triangle t it may touch. With d_st the distance from x_s
+to triangle t, the contact energy sums over every pair closer than the thickness,
 
-    E_c = sum_s (k_s / 2) (delta - d_s)^2    for d_s < delta, else 0,
+    E_c = sum_(s, t) (k_s / 2) (delta - d_st)^2    for d_st < delta, else 0,
 
 k_s [N/m] the vertex's penalty stiffness (host side: k_s = kappa A_s, kappa [Pa/m] the
 area stiffness, A_s the vertex's share of the rest surface area). "May touch" excludes
 every triangle whose rest distance to s is below an exclusion distance (the triangles
-that contain s, and any that touch it at rest), a fixed set, so d_s is the minimum of a
-fixed family of continuous functions: E_c is continuous, and C1 wherever the nearest
-triangle is unique. Its force is the exact gradient.
+that contain s, and any that touch it at rest), a fixed set. The distance to one triangle
+is C1 off the triangle, and each term is C1 where it starts (a quadratic from zero), so
+E_c is C1 and Newton converges on it. (The penalty of the nearest triangle alone, a
+minimum over the family, has a kink wherever two triangles are equally near, as in the
+dent a pressed vertex makes in the facing wall: the implicit solver's line search stalled
+there, BENCHMARKS.md. The price of the sum: near an edge or a corner of the facing
+surface, within the thickness, two or more triangles push, so the penalty is locally
+stiffer there, by the number of triangles, at the 1e-3-of-delta penetrations it works at.)
+Its force is the exact gradient.
 
 Derivative
 ----------
@@ -266,28 +272,28 @@ def contact_force_kernel(
     thickness: float,
     f: wp.array(dtype=wp.vec3),
 ):
-    """Contact forces f_s = k (delta - d) n on vertex s, -w_i f_s on its triangle, added to f [N].
+    """Contact forces f_s = k (delta - d) n on vertex s, -w_i f_s on the triangle, added to
+    f [N], for every triangle of s's Verlet list closer than the thickness.
 
-    One thread per surface vertex, over its Verlet list; ``f`` is indexed by model node
-    (``nodes[s]``).
+    One thread per surface vertex; ``f`` is indexed by model node (``nodes[s]``).
     """
     s = wp.tid()
-    if count[s] == 0:
-        return
-    t, w, d = nearest_candidate(s, thickness, points, tris, candidates, count)
-    if t == NO_FACE:
-        return
-    i = tris[t, 0]
-    j = tris[t, 1]
-    k = tris[t, 2]
     x = points[s]
-    n = contact_normal(x, weighted_point(w, points[i], points[j], points[k]), d, points[i],
-                       points[j], points[k])
-    fs = (stiffness[s] * (thickness - d)) * n
-    wp.atomic_add(f, nodes[s], fs)
-    wp.atomic_add(f, nodes[i], -w[0] * fs)
-    wp.atomic_add(f, nodes[j], -w[1] * fs)
-    wp.atomic_add(f, nodes[k], -w[2] * fs)
+    for c in range(count[s]):
+        t = candidates[s, c]
+        i = tris[t, 0]
+        j = tris[t, 1]
+        k = tris[t, 2]
+        w = triangle_closest_weights(x, points[i], points[j], points[k])
+        cp = weighted_point(w, points[i], points[j], points[k])
+        d = wp.length(x - cp)
+        if d < thickness:
+            n = contact_normal(x, cp, d, points[i], points[j], points[k])
+            fs = (stiffness[s] * (thickness - d)) * n
+            wp.atomic_add(f, nodes[s], fs)
+            wp.atomic_add(f, nodes[i], -w[0] * fs)
+            wp.atomic_add(f, nodes[j], -w[1] * fs)
+            wp.atomic_add(f, nodes[k], -w[2] * fs)
 
 
 @wp.kernel
@@ -300,7 +306,8 @@ def contact_pair_kernel(
     face: wp.array(dtype=wp.int32),
     weights: wp.array(dtype=wp.vec3),
 ):
-    """face[s], weights[s]: the pair ``contact_force_kernel`` acts on (face -1 if none)."""
+    """face[s], weights[s]: the nearest of s's triangles within ``thickness`` (face -1 if
+    none), so s is in contact where face[s] >= 0."""
     s = wp.tid()
     face[s] = NO_FACE
     if count[s] == 0:
@@ -331,6 +338,17 @@ def clearance_kernel(
     distance[s] = d
 
 
+@wp.func
+def admissible(X: wp.vec3, rest: wp.array(dtype=wp.vec3), i: int, j: int, k: int,
+               exclusion: float) -> float:
+    """Rest distance [m] of rest point X to triangle ijk if at least ``exclusion``, else -1."""
+    w0 = triangle_closest_weights(X, rest[i], rest[j], rest[k])
+    d0 = wp.length(X - weighted_point(w0, rest[i], rest[j], rest[k]))
+    if d0 >= exclusion:
+        return d0
+    return -1.0
+
+
 @wp.kernel
 def contact_energy_kernel(
     mesh: wp.uint64,
@@ -343,14 +361,29 @@ def contact_energy_kernel(
     energy: wp.array(dtype=float),
     distance: wp.array(dtype=float),
 ):
-    """energy[s] = (k_s / 2) (delta - d_s)^2 [J] and distance[s] = d_s [m] (-1 if none)."""
+    """energy[s] = sum over admissible triangles t closer than delta of (k_s / 2)
+    (delta - d_st)^2 [J]; distance[s] = the nearest such d_st [m] (-1 if none)."""
     s = wp.tid()
-    t, w, d, d0 = nearest_face(mesh, s, thickness, points, rest, tris, exclusion)
-    distance[s] = -1.0
-    if t != NO_FACE:
-        distance[s] = d
-        g = thickness - d
-        energy[s] = 0.5 * stiffness[s] * g * g
+    x = points[s]
+    r = wp.vec3(thickness, thickness, thickness)
+    query = wp.mesh_query_aabb(mesh, x - r, x + r)
+    e = float(0.0)
+    nearest = float(-1.0)
+    for t in query:
+        i = tris[t, 0]
+        j = tris[t, 1]
+        k = tris[t, 2]
+        if i != s and j != s and k != s:
+            w = triangle_closest_weights(x, points[i], points[j], points[k])
+            d = wp.length(x - weighted_point(w, points[i], points[j], points[k]))
+            if d < thickness:
+                if admissible(rest[s], rest, i, j, k, exclusion) >= 0.0:
+                    g = thickness - d
+                    e += 0.5 * stiffness[s] * g * g
+                    if nearest < 0.0 or d < nearest:
+                        nearest = d
+    energy[s] = e
+    distance[s] = nearest
 
 
 @wp.kernel
@@ -367,23 +400,52 @@ def contact_stiffness_kernel(
 ):
     """Gershgorin row sums row[a] += 2 k |g_a| [N/m] of the pairs about to touch.
 
-    ``row`` is indexed by surface vertex. Pairs within ``thickness + margin`` [m] are
-    counted as if active (see below), so the bound holds before they close.
+    ``row`` is indexed by surface vertex. A vertex's nearest admissible triangle counts,
+    as if active, once within ``thickness + margin`` [m], so the bound holds before the
+    pair closes; its other triangles once within ``2 thickness`` (only triangles that near
+    can press on the vertex together with the nearest: counting every triangle within the
+    margin made the bound 3.5 times the true frequency on tests/test_contact.py's blocks).
     """
     s = wp.tid()
-    t, w, d, d0 = nearest_face(mesh, s, thickness + margin, points, rest, tris, exclusion)
-    if t == NO_FACE:
-        return
-    # A pair counts once it is within the margin of touching, or has closed half its rest
-    # distance to the thickness: a pair that is merely near at rest (two triangles apart on
-    # a fine surface) does not tighten the step until it is really squeezed.
-    if d >= thickness + wp.min(margin, 0.5 * (d0 - thickness)):
-        return
+    x = points[s]
+    radius = thickness + margin
+    r = wp.vec3(radius, radius, radius)
+    query = wp.mesh_query_aabb(mesh, x - r, x + r)
     two_k = 2.0 * stiffness[s]
-    wp.atomic_add(row, s, two_k)
-    wp.atomic_add(row, tris[t, 0], two_k * w[0])
-    wp.atomic_add(row, tris[t, 1], two_k * w[1])
-    wp.atomic_add(row, tris[t, 2], two_k * w[2])
+    best = int(NO_FACE)
+    best_w = wp.vec3(0.0)
+    best_d = float(radius)
+    best_counted = int(0)
+    for t in query:
+        i = tris[t, 0]
+        j = tris[t, 1]
+        k = tris[t, 2]
+        if i != s and j != s and k != s:
+            w = triangle_closest_weights(x, points[i], points[j], points[k])
+            d = wp.length(x - weighted_point(w, points[i], points[j], points[k]))
+            if d < radius:
+                d0 = admissible(rest[s], rest, i, j, k, exclusion)
+                # A pair counts once it is that near, or has closed half its rest
+                # distance to the thickness: a pair that is merely near at rest (two
+                # triangles apart on a fine surface) does not tighten the step until it
+                # is really squeezed.
+                if d0 >= 0.0:
+                    near = d < thickness + wp.min(thickness, 0.5 * (d0 - thickness))
+                    if near:
+                        wp.atomic_add(row, s, two_k)
+                        wp.atomic_add(row, i, two_k * w[0])
+                        wp.atomic_add(row, j, two_k * w[1])
+                        wp.atomic_add(row, k, two_k * w[2])
+                    if d < best_d and d < thickness + wp.min(margin, 0.5 * (d0 - thickness)):
+                        best = t
+                        best_w = w
+                        best_d = d
+                        best_counted = int(near)
+    if best != NO_FACE and best_counted == 0:
+        wp.atomic_add(row, s, two_k)
+        wp.atomic_add(row, tris[best, 0], two_k * best_w[0])
+        wp.atomic_add(row, tris[best, 1], two_k * best_w[1])
+        wp.atomic_add(row, tris[best, 2], two_k * best_w[2])
 
 
 @wp.kernel

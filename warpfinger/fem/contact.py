@@ -4,8 +4,9 @@ What is modelled: every boundary vertex against every boundary triangle it does 
 at rest (so the facing walls of the gaps, a chamber collapsing under vacuum, and the
 finger curling onto itself are all covered), frictionless, without contact damping. The
 energy, its gradient and the time-step bound are derived in ``warpfinger.kernels.contact``:
-E_c = sum_s (k_s / 2) (delta - d_s)^2 for a vertex s closer than the thickness delta to its
-nearest admissible triangle. Not modelled: edge-edge proximity. Two faces pressed together
+E_c = sum (k_s / 2) (delta - d_st)^2 over the pairs of a vertex s and an admissible triangle t
+closer than the thickness delta (every such triangle, not only the nearest: the sum is C1
+where the nearest would switch). Not modelled: edge-edge proximity. Two faces pressed together
 are held apart by the vertices of both sides, which is what the gap walls do; two edges
 crossing with every vertex clear of the other surface are not seen.
 
@@ -197,9 +198,10 @@ class ContactPenalty:
 
         Returns:
             (vertex_node (P,), triangle_nodes (P, 3), weights (P, 3), stiffness (P,)):
-            model nodes of each pair's vertex and triangle, the barycentric weights of the
-            closest point (float32-accurate) and k_s [N/m], the pairs on which
-            :meth:`add_forces` acts.
+            model nodes of each vertex within reach and of its nearest triangle, the
+            barycentric weights of the closest point (float32-accurate) and k_s [N/m]; one
+            row per vertex (:meth:`add_forces` acts on every triangle of its Verlet list
+            within the thickness, ``warpfinger.fem.terms.contact`` lists them all).
         """
         self._gather(state)
         if float(self._move.numpy()[0]) > 0.5 * self.skin:

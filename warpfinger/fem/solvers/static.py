@@ -572,9 +572,10 @@ class SolverStatic:
         """Backtracking from the contact step limit: (alpha, y + alpha step, merit there)
         for the first alpha that keeps every element positive and decreases ``merit``
         enough (Armijo; below the merit's float64 resolution the decrease cannot be seen,
-        and the step is taken), or None below alpha = 2^-12."""
+        and the step is taken), or None after 12 halvings of the limit."""
         alpha = self._contact_step_limit(y, step)
-        while alpha >= 2.0 ** -12:
+        floor = 2.0 ** -12 * alpha
+        while alpha >= floor and alpha > 0.0:
             trial = y + alpha * step
             if self._min_volume_ratio(trial)[0] > 0.0:
                 pi_trial = merit(trial)

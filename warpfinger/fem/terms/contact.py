@@ -1,15 +1,14 @@
 """Penalty self-contact (``warpfinger.fem.contact.ContactPenalty``) on the host, float64.
 
-E_c = sum_s (k_s / 2) (delta - d_s)^2 over the surface vertices s closer than the contact
-thickness delta to their nearest admissible triangle (closest point c_s = sum_i w_i x_i,
-d_s = |x_s - c_s|, n_s = (x_s - c_s) / d_s). Gradient: -k_s g_s n_s at s and
-+k_s g_s w_i n_s at the triangle's nodes (g_s = delta - d_s), the gradient of the distance
-with w held (the closest point is stationary). Hessian: the Gauss-Newton part
+E_c = sum over pairs (s, t) of (k_s / 2) (delta - d_st)^2: every surface vertex s and every
+admissible triangle t closer than the contact thickness delta (closest point
+c = sum_i w_i x_i, d_st = |x_s - c|, n = (x_s - c) / d_st). Gradient: -k_s g n at s and
++k_s g w_i n at the triangle's nodes (g = delta - d_st), the gradient of the distance with
+w held (the closest point is stationary). Hessian: the Gauss-Newton part
 k_s (dd/dx)(dd/dx)^T, dd/dx = (n, -w_0 n, -w_1 n, -w_2 n), the curvature of the distance
 dropped, which keeps the matrix positive semi-definite (the static solver's tangent).
-The pairs come from the device broad phase; the nearest triangle and its closest point
-are chosen again in float64 (``pairs``), so the energy is continuous where the nearest
-triangle changes. ``max_step`` bounds a Newton step so that no vertex crosses its
+The vertices come from the device broad phase; their Verlet lists are tested again in
+float64 (``pairs``). ``max_step`` bounds a Newton step so that no vertex crosses its
 nearest triangle (a penalty acts only inside the thickness).
 """
 
@@ -85,12 +84,11 @@ class Contact(EnergyTerm):
         # Vertices a little beyond the thickness too: whether a vertex touches is decided
         # in float64 below (a float32 test at the skin's edge flipped pairs in and out).
         s, tri, _, k = c.pairs(self._scratch, reach=c.thickness * (1.0 + 1e-3))
-        # The touching vertices from the device; their nearest candidate triangle chosen
-        # again in float64, and its closest point, so that the energy is the float64 minimum
-        # over the candidates (continuous where the nearest triangle changes: a float32
-        # choice between two nearly equidistant triangles left jumps in it far above what a
-        # converging Newton step decreases, and stalled the line search) and the force its
-        # exact gradient.
+        # The vertices near a triangle, from the device; every triangle of their Verlet
+        # lists is tested again in float64, and each one closer than the thickness is a
+        # pair (the energy sums over them all, so it is C1: a minimum over the candidates,
+        # one triangle per vertex, has a kink wherever two triangles are equally near, as
+        # in the dent a pressed vertex makes; Newton's line search stalled there).
         if len(s):
             if self._surface_index is None:
                 self._surface_index = np.full(self.node_count, -1, dtype=np.int64)
@@ -98,16 +96,12 @@ class Contact(EnergyTerm):
             where = self._surface_index[s]
             cand = c._candidates.numpy()[where]                       # (P, width) tris
             count = c._count.numpy()[where]
-            valid = np.arange(cand.shape[1])[None, :] < count[:, None]
-            pair, col = np.nonzero(valid)
+            pair, col = np.nonzero(np.arange(cand.shape[1])[None, :] < count[:, None])
             ctri = c.surface_nodes[c.surface_tris[cand[pair, col]]].astype(np.int64)
             cw = closest_weights(x[s[pair]], x[ctri[:, 0]], x[ctri[:, 1]], x[ctri[:, 2]])
             cd = np.linalg.norm(x[s[pair]] - np.einsum("pi,pij->pj", cw, x[ctri]), axis=1)
-            dist = np.full(valid.shape, np.inf)
-            dist[pair, col] = cd
-            best = np.argmin(dist, axis=1)
-            cand_best = cand[np.arange(len(s)), best]
-            tri = c.surface_nodes[c.surface_tris[cand_best]].astype(np.int64)
+            near = cd < c.thickness
+            s, tri, k = s[pair[near]], ctri[near], k[pair[near]]
         w = closest_weights(x[s], x[tri[:, 0]], x[tri[:, 1]], x[tri[:, 2]])
         diff = x[s] - np.einsum("pi,pij->pj", w, x[tri])
         d = np.linalg.norm(diff, axis=1)
