@@ -114,6 +114,17 @@ def weighted_point(w: wp.vec3, a: wp.vec3, b: wp.vec3, c: wp.vec3) -> wp.vec3:
 
 
 @wp.func
+def pair_closest(x: wp.vec3, points: wp.array(dtype=wp.vec3), tris: wp.array2d(dtype=wp.int32),
+                 t: int):
+    """(closest-point weights, distance [m]) of point x to triangle t."""
+    a = points[tris[t, 0]]
+    b = points[tris[t, 1]]
+    c = points[tris[t, 2]]
+    w = triangle_closest_weights(x, a, b, c)
+    return w, wp.length(x - weighted_point(w, a, b, c))
+
+
+@wp.func
 def nearest_face(
     mesh: wp.uint64,
     s: int,
@@ -374,8 +385,7 @@ def contact_energy_kernel(
         j = tris[t, 1]
         k = tris[t, 2]
         if i != s and j != s and k != s:
-            w = triangle_closest_weights(x, points[i], points[j], points[k])
-            d = wp.length(x - weighted_point(w, points[i], points[j], points[k]))
+            w, d = pair_closest(x, points, tris, t)
             if d < thickness:
                 if admissible(rest[s], rest, i, j, k, exclusion) >= 0.0:
                     g = thickness - d
@@ -400,11 +410,12 @@ def contact_stiffness_kernel(
 ):
     """Gershgorin row sums row[a] += 2 k |g_a| [N/m] of the pairs about to touch.
 
-    ``row`` is indexed by surface vertex. A vertex's nearest admissible triangle counts,
-    as if active, once within ``thickness + margin`` [m], so the bound holds before the
-    pair closes; its other triangles once within ``2 thickness`` (only triangles that near
-    can press on the vertex together with the nearest: counting every triangle within the
-    margin made the bound 3.5 times the true frequency on tests/test_contact.py's blocks).
+    ``row`` is indexed by surface vertex. Every admissible pair within
+    ``thickness + margin`` [m] is counted as if active (see below), so the bound holds
+    before the pairs close, also for a vertex sliding fast along the facing wall onto
+    triangles it was not touching (counting only the nearest within the margin, and the
+    others within twice the thickness, let the random schedule blow up on the coarse
+    finger at t = 0.43 s).
     """
     s = wp.tid()
     x = points[s]
@@ -412,40 +423,23 @@ def contact_stiffness_kernel(
     r = wp.vec3(radius, radius, radius)
     query = wp.mesh_query_aabb(mesh, x - r, x + r)
     two_k = 2.0 * stiffness[s]
-    best = int(NO_FACE)
-    best_w = wp.vec3(0.0)
-    best_d = float(radius)
-    best_counted = int(0)
     for t in query:
         i = tris[t, 0]
         j = tris[t, 1]
         k = tris[t, 2]
         if i != s and j != s and k != s:
-            w = triangle_closest_weights(x, points[i], points[j], points[k])
-            d = wp.length(x - weighted_point(w, points[i], points[j], points[k]))
+            w, d = pair_closest(x, points, tris, t)
             if d < radius:
                 d0 = admissible(rest[s], rest, i, j, k, exclusion)
-                # A pair counts once it is that near, or has closed half its rest
-                # distance to the thickness: a pair that is merely near at rest (two
-                # triangles apart on a fine surface) does not tighten the step until it
-                # is really squeezed.
-                if d0 >= 0.0:
-                    near = d < thickness + wp.min(thickness, 0.5 * (d0 - thickness))
-                    if near:
-                        wp.atomic_add(row, s, two_k)
-                        wp.atomic_add(row, i, two_k * w[0])
-                        wp.atomic_add(row, j, two_k * w[1])
-                        wp.atomic_add(row, k, two_k * w[2])
-                    if d < best_d and d < thickness + wp.min(margin, 0.5 * (d0 - thickness)):
-                        best = t
-                        best_w = w
-                        best_d = d
-                        best_counted = int(near)
-    if best != NO_FACE and best_counted == 0:
-        wp.atomic_add(row, s, two_k)
-        wp.atomic_add(row, tris[best, 0], two_k * best_w[0])
-        wp.atomic_add(row, tris[best, 1], two_k * best_w[1])
-        wp.atomic_add(row, tris[best, 2], two_k * best_w[2])
+                # A pair counts once it is within the margin of touching, or has closed
+                # half its rest distance to the thickness: a pair that is merely near at
+                # rest (two triangles apart on a fine surface) does not tighten the step
+                # until it is really squeezed.
+                if d0 >= 0.0 and d < thickness + wp.min(margin, 0.5 * (d0 - thickness)):
+                    wp.atomic_add(row, s, two_k)
+                    wp.atomic_add(row, i, two_k * w[0])
+                    wp.atomic_add(row, j, two_k * w[1])
+                    wp.atomic_add(row, k, two_k * w[2])
 
 
 @wp.kernel

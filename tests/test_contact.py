@@ -318,7 +318,11 @@ def test_stable_dt_bounds_the_contact_frequency():
         state.set_positions(x + eps * v)
         w = -(contact.forces(state) - f0) / eps / model.node_mass_np[:, None] * free
         lam, v = float(np.sum(v * w)), w
-    assert 0.3 * bound < math.sqrt(lam) <= bound
+    # The bound of the touching pairs alone (margin 0) holds and is within Gershgorin's
+    # usual factor of the truth; the margin's pairs (every triangle within thickness +
+    # dt_margin, counted before they touch) only add to it.
+    active = contact.omega_max(state, margin=0.0)
+    assert 0.3 * active < math.sqrt(lam) <= active <= bound
     # The solver's step combines both: 1 / dt^2 = 1 / dt_e^2 + (omega_c / 2)^2.
     plain = SolverExplicit(model)
     dt_e = plain.stable_dt(state) / plain.cfl_safety
