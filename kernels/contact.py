@@ -396,6 +396,17 @@ def contact_energy_kernel(
     distance[s] = nearest
 
 
+@wp.func
+def squeezed(d: float, d0: float, thickness: float, margin: float) -> int:
+    """1 if a pair at distance d (rest distance d0) [m] is within ``margin`` of touching
+    and has closed half its rest distance to the thickness, else 0: a pair merely near at
+    rest (two triangles apart on a fine surface) does not tighten the step until it is
+    really squeezed."""
+    if d0 >= 0.0 and d < thickness + wp.min(margin, 0.5 * (d0 - thickness)):
+        return 1
+    return 0
+
+
 @wp.kernel
 def contact_stiffness_kernel(
     mesh: wp.uint64,
@@ -410,32 +421,43 @@ def contact_stiffness_kernel(
 ):
     """Gershgorin row sums row[a] += 2 k |g_a| [N/m] of the pairs about to touch.
 
-    ``row`` is indexed by surface vertex. Every admissible pair within
-    ``thickness + margin`` [m] is counted as if active (see below), so the bound holds
-    before the pairs close, also for a vertex sliding fast along the facing wall onto
-    triangles it was not touching (counting only the nearest within the margin, and the
-    others within twice the thickness, let the random schedule blow up on the coarse
-    finger at t = 0.43 s).
+    ``row`` is indexed by surface vertex. A vertex's nearest admissible triangle counts,
+    as if active, once within ``thickness + margin`` [m] (so the bound holds before the
+    pair closes, at closing speeds up to margin per refresh of the step); each other
+    triangle within that reach counts if it is less than ``2 thickness`` farther than the
+    nearest. Only those can press on the vertex together with the nearest: approaching a
+    surface, a triangle at lateral offset s from the nearest feature is sqrt(d^2 + s^2) - d
+    <= s farther, and it touches only if s < thickness; the second thickness leaves room
+    for sliding. (Counting every triangle within the margin halved the step on the coarse
+    finger at 6 kPa, with no pair touching.)
     """
     s = wp.tid()
     x = points[s]
     radius = thickness + margin
     r = wp.vec3(radius, radius, radius)
-    query = wp.mesh_query_aabb(mesh, x - r, x + r)
-    two_k = 2.0 * stiffness[s]
-    for t in query:
+    nearest = float(radius)
+    for t in wp.mesh_query_aabb(mesh, x - r, x + r):
         i = tris[t, 0]
         j = tris[t, 1]
         k = tris[t, 2]
         if i != s and j != s and k != s:
             w, d = pair_closest(x, points, tris, t)
-            if d < radius:
-                d0 = admissible(rest[s], rest, i, j, k, exclusion)
-                # A pair counts once it is within the margin of touching, or has closed
-                # half its rest distance to the thickness: a pair that is merely near at
-                # rest (two triangles apart on a fine surface) does not tighten the step
-                # until it is really squeezed.
-                if d0 >= 0.0 and d < thickness + wp.min(margin, 0.5 * (d0 - thickness)):
+            if d < nearest:
+                if squeezed(d, admissible(rest[s], rest, i, j, k, exclusion), thickness,
+                            margin) == 1:
+                    nearest = d
+    if nearest >= radius:
+        return
+    two_k = 2.0 * stiffness[s]
+    for t in wp.mesh_query_aabb(mesh, x - r, x + r):
+        i = tris[t, 0]
+        j = tris[t, 1]
+        k = tris[t, 2]
+        if i != s and j != s and k != s:
+            w, d = pair_closest(x, points, tris, t)
+            if d < nearest + 2.0 * thickness:
+                if squeezed(d, admissible(rest[s], rest, i, j, k, exclusion), thickness,
+                            margin) == 1:
                     wp.atomic_add(row, s, two_k)
                     wp.atomic_add(row, i, two_k * w[0])
                     wp.atomic_add(row, j, two_k * w[1])
