@@ -25,9 +25,11 @@ vertex has moved skin / 2 since (checked every pass). A BVH query per vertex cos
 much as the whole elastic step on the CPU (measured), the list pass a few per cent of it.
 
 Time step: ``limit_dt`` combines the elastic estimate with a Gershgorin bound on the contact
-frequency over the pairs within ``delta + dt_margin`` (and halfway closed from their rest
-distance): contacts are counted before they close, and nothing changes while every surface
-is farther apart than that.
+frequency: each vertex's nearest admissible triangle within ``delta + dt_margin`` (and halfway
+closed from its rest distance), and the vertex's other triangles less than 2 delta farther
+than that one (those that can touch together with it), counted as if in contact. Contacts are
+counted before they close, and nothing changes while every surface is farther apart than
+that.
 
 XPBD (not implemented here): each active pair becomes one inequality constraint
 C = d(x_s, triangle) - delta >= 0 with gradient (n, -w_0 n, -w_1 n, -w_2 n), compliance
