@@ -56,7 +56,8 @@ Modified Newton. A factorisation is kept while it keeps converging: the next ite
 (also the first of the next step, when the inertia weight w is unchanged) solves with the
 factors of an earlier tangent, and the tangent is assembled and factored anew only where
 that step is not a descent direction, its line search fails, or the iteration reduced
-max |r| by less than ``contraction``. ``summary_fields`` reports steps, Newton iterations
+max |r| by less than ``contraction`` (``stalled_contraction`` once a fresh factorisation
+itself converged that slowly). ``summary_fields`` reports steps, Newton iterations
 (accepted linear solves) and factorisations per case.
 
 Relaxation (a frame past a limit point where Newton statics fails) is the explicit
@@ -151,6 +152,12 @@ class SolverImplicit(Solver):
     """Modified Newton keeps a factorisation while each iteration reduces max |r| at least
     by this factor (linear convergence at that rate costs fewer factorisations than the
     quadratic steps they would buy)."""
+
+    stalled_contraction: float = 0.9
+    """Where a fresh factorisation contracted max |r| by less than ``contraction`` (linear
+    convergence that a new tangent does not cure: touching pairs whose distance curvature
+    the Gauss-Newton tangent leaves out), the factors are kept while each iteration
+    reduces max |r| at least by this factor."""
 
     def __init__(self, model: Model, config=None, *, max_speed: float | None = None,
                  terms=(), contact=None, substrate=None):
@@ -348,7 +355,7 @@ class SolverImplicit(Solver):
         if norm <= goal:
             return y, None
         factors_before = self._linear.count
-        fresh = False
+        fresh = stalled = False
         try:
             for _ in range(self.max_iterations):
                 rf = r.ravel()[free]
@@ -395,7 +402,14 @@ class SolverImplicit(Solver):
                     # linearly at a rate near 1 (measured 0.997 on the 6 mm finger at
                     # 7.2 kPa) while the residual is already small.
                     return y, None
-                if norm > self.contraction * before:
+                rate = norm / before
+                if fresh and rate > self.contraction:
+                    # A new tangent converged no faster: the rate is the Gauss-Newton
+                    # contact tangent's (its missing curvature), not the factors' age.
+                    # Keep them while they still contract at all.
+                    stalled = True
+                if not fresh and rate > (self.stalled_contraction if stalled
+                                         else self.contraction):
                     self._factored = None
                 fresh = False
             return None, f"no convergence in {self.max_iterations} Newton iterations"
