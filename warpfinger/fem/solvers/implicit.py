@@ -328,6 +328,14 @@ class SolverImplicit(Solver):
         if self.static._min_volume_ratio(start)[0] <= 0.0:
             start = x.copy()
             start[fixed] = target[fixed]
+        # The predictor moves the surface by the step's motion (mm at the curling finger's
+        # speed), far more than the 0.2 mm contact thickness: limited like a Newton step, so
+        # that Newton does not start with a wall already through its neighbour, where the
+        # penalty, acting only within the thickness, holds it there (walls 1.9 mm through
+        # each other at 19 kPa on the coarse finger without this).
+        limit = self.static._contact_step_limit(x, start - x)
+        if limit < 1.0:
+            start = x + limit * (start - x)
         y, failure = self._newton(start, *loads, x)
         if y is None:
             return failure
