@@ -11,7 +11,8 @@ max over frames |tip - tip_ref| / max over frames |tip_ref - settled tip|.
     python tools/bench_study_solvers.py --out runs/bench_solvers \
         --configs explicit:1:6:1 implicit:1:6:1 implicit:1:3:2
 
-A configuration is ``solver:order:grid_mm:layers``. Finished runs in ``--out`` are
+A configuration is ``solver:order:grid_mm:layers``, with ``:implicit_dt_ms`` for the
+implicit solver's step (default: the scene's). Finished runs in ``--out`` are
 reused (``reproduce`` keeps finished cases; the time log of the earlier run is kept), so
 an interrupted benchmark resumes. Writes the BENCHMARKS.md section given by ``--section``.
 """
@@ -34,15 +35,18 @@ CASES = ("p04kPa", "p10kPa", "p19kPa", "random_s0")
 
 
 def parse_config(text: str) -> dict:
-    """``solver:order:grid_mm:layers`` -> dict with a folder label."""
+    """``solver:order:grid_mm:layers[:implicit_dt_ms]`` -> dict with a folder label."""
     try:
-        solver, order, grid, layers = text.split(":")
+        solver, order, grid, layers, *dt = text.split(":")
         cfg = {"solver": solver, "order": int(order), "grid_mm": float(grid),
-               "layers": int(layers)}
+               "layers": int(layers), "dt_ms": float(dt[0]) if dt else None}
+        if len(dt) > 1:
+            raise ValueError
     except ValueError:
-        raise SystemExit(f"--configs {text!r}: expected solver:order:grid_mm:layers, "
-                         "e.g. implicit:1:6:1") from None
-    cfg["label"] = f"{solver}_p{cfg['order']}_{grid}mm_{layers}"
+        raise SystemExit(f"--configs {text!r}: expected solver:order:grid_mm:layers"
+                         "[:implicit_dt_ms], e.g. implicit:1:6:1") from None
+    cfg["label"] = f"{solver}_p{cfg['order']}_{grid}mm_{layers}" + (
+        f"_dt{dt[0]}ms" if dt else "")
     return cfg
 
 
@@ -61,6 +65,8 @@ def run_config(cfg: dict, out: Path) -> dict:
                "--set", f"mesh.order={cfg['order']}",
                "--set", f"mesh.max_size_mm={cfg['grid_mm']}",
                "--set", f"mesh.min_layers={cfg['layers']}"]
+        if cfg["dt_ms"] is not None:
+            cmd += ["--set", f"solver.implicit_dt_ms={cfg['dt_ms']}"]
         print(" ".join(cmd[2:]), flush=True)
         with open(log, "w") as f:
             rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
