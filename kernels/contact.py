@@ -361,6 +361,43 @@ def admissible(X: wp.vec3, rest: wp.array(dtype=wp.vec3), i: int, j: int, k: int
 
 
 @wp.kernel
+def step_limit_kernel(
+    mesh: wp.uint64,
+    points: wp.array(dtype=wp.vec3),
+    moves: wp.array(dtype=wp.vec3),
+    rest: wp.array(dtype=wp.vec3),
+    tris: wp.array2d(dtype=wp.int32),
+    radius: float,
+    exclusion: float,
+    limit: wp.array(dtype=float),
+):
+    """limit[s]: the largest alpha <= 1 for which the motion alpha * moves keeps surface
+    vertex s from closing more than 0.9 of its distance to any admissible triangle within
+    ``radius`` [m], the approach measured along the pair's current normal (linearised;
+    not an exact continuous collision test)."""
+    s = wp.tid()
+    x = points[s]
+    dx = moves[s]
+    r = wp.vec3(radius, radius, radius)
+    best = float(1.0)
+    for t in wp.mesh_query_aabb(mesh, x - r, x + r):
+        i = tris[t, 0]
+        j = tris[t, 1]
+        k = tris[t, 2]
+        if i != s and j != s and k != s:
+            w, d = pair_closest(x, points, tris, t)
+            if d < radius:
+                if admissible(rest[s], rest, i, j, k, exclusion) >= 0.0:
+                    cp = weighted_point(w, points[i], points[j], points[k])
+                    n = contact_normal(x, cp, d, points[i], points[j], points[k])
+                    rel = dx - weighted_point(w, moves[i], moves[j], moves[k])
+                    m = -wp.dot(rel, n)
+                    if m > 0.0:
+                        best = wp.min(best, 0.9 * d / m)
+    limit[s] = best
+
+
+@wp.kernel
 def contact_energy_kernel(
     mesh: wp.uint64,
     points: wp.array(dtype=wp.vec3),

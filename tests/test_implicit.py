@@ -396,3 +396,27 @@ def test_factors_are_kept_across_steps_that_differ_by_rounding():
     assert np.abs(again - d).max() <= 1e-9 * np.abs(d).max()
     solver.inertia.set_step(0.5 * c, x, anchor=x)              # a halved step
     assert solver._reuse(rf) is None
+
+
+def test_a_fast_block_is_stopped_by_contact_not_carried_through():
+    # Block B falls onto block A at 2 m/s; one 5 ms step would carry B 10 mm, through A
+    # (3 mm thick, 1 mm below). The predictor x_n + h v_n is limited like a Newton step
+    # (no surface vertex through its nearest triangle), so Newton starts on the right side
+    # of the wall and the penalty stops B: no vertex of B ends inside A.
+    from tests.test_contact import two_blocks
+    from warpfinger.fem.contact import ContactPenalty
+
+    scene, mesh, model, n_a = two_blocks(1.0e-3)
+    contact = ContactPenalty(model, stiffness_factor=0.25)
+    solver = SolverImplicit(model, scene.solver, contact=contact)
+    a, b = model.state(), model.state()
+    v = np.zeros((model.node_count, 3))
+    v[n_a:, 2] = -2.0
+    a.particle_qd.assign(v.astype(np.float32))
+    control = model.control()
+    solver.step(a, b, control, 5.0e-3, damping=0.0)
+    x = b.positions()
+    assert contact.penetration(b) == 0.0
+    # B has not gone past A's top face (z = 3 mm), and it has come down onto it.
+    assert x[n_a:, 2].min() > 3.0e-3
+    assert x[n_a:, 2].min() < 3.0e-3 + 1.0e-3

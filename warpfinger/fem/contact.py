@@ -237,6 +237,22 @@ class ContactPenalty:
         dist = np.where(face >= 0, d.numpy().astype(np.float64), np.inf)
         return face, w.numpy().astype(np.float64), dist
 
+    def step_limit(self, state, moves: np.ndarray, radius: float) -> float:
+        """Largest alpha <= 1 such that moving the surface by alpha * ``moves`` (model
+        nodes, (N, 3) [m]) from ``state`` closes no vertex-triangle pair within ``radius``
+        [m] by more than 0.9 of its distance (``kernels.contact.step_limit_kernel``: every
+        admissible triangle in reach, not only the nearest, so that a body moving as a
+        whole is not judged by its own triangles)."""
+        self.update(state)
+        move = self._buffer("step_move", wp.vec3)
+        move.assign(np.asarray(moves, dtype=np.float32)[self.surface_nodes])
+        out = self._buffer("step_limit", float)
+        wp.launch(kc.step_limit_kernel, dim=self.vertex_count,
+                  inputs=[self.mesh.id, self._points, move, self._rest, self._tris,
+                          float(radius), self.exclusion], outputs=[out],
+                  device=self.model.device)
+        return float(out.numpy().min(initial=1.0))
+
     def _build_lists(self) -> None:
         """Rebuild the Verlet lists at the gathered points (growing them if they overflow)."""
         self.mesh.refit()

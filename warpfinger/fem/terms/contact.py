@@ -112,35 +112,23 @@ class Contact(EnergyTerm):
         return out
 
     def max_step(self, x, step) -> float:
-        """Largest alpha <= 1 that moves no surface vertex through its nearest triangle.
+        """Largest alpha <= 1 that moves no surface vertex through a triangle.
 
-        A penalty acts only inside the contact thickness, so one Newton step can carry a
-        wall through its neighbour (VALIDATION.md). For each surface vertex s and the
-        nearest admissible triangle within reach of the step (at distance d_s, closest point c = sum w_i x_i), the
-        step moves s toward c by m_s = -(dx_s - sum w_i dx_i) . (x_s - c) / d_s;
-        alpha m_s <= 0.9 d_s keeps s on its side of that triangle. (Not a full continuous
-        collision check: a triangle farther than the nearest one could be crossed by a
-        large step.)
+        A penalty acts only inside the contact thickness, so one Newton step (or the
+        implicit solver's predictor) can carry a wall through its neighbour (VALIDATION.md).
+        For each surface vertex s and every admissible triangle within reach of the step
+        (at distance d, closest point c = sum w_i x_i, normal n = (x_s - c) / d), the step
+        closes the pair by m = -(dx_s - sum w_i dx_i) . n; alpha m <= 0.9 d keeps s on its
+        side (``ContactPenalty.step_limit``). Every triangle in reach counts, not only the
+        nearest, which for a body moving as a whole is often one of its own. Not an exact
+        continuous collision test: the approach is linearised along the current normal.
         """
         nodes = self.penalty.surface_nodes
         reach = float(np.linalg.norm(step[nodes], axis=1).max()) * 2.0
         if reach <= 0.0:
             return 1.0
         self._scratch.set_positions(x)
-        face, w, dist = self.penalty.clearance(self._scratch, reach + self.penalty.thickness)
-        near = np.flatnonzero(face >= 0)
-        if len(near) == 0:
-            return 1.0
-        tri = nodes[self.penalty.surface_tris[face[near]]]
-        rel = step[nodes[near]] - np.einsum("pi,pij->pj", w[near], step[tri])
-        gap = x[nodes[near]] - np.einsum("pi,pij->pj", w[near], x[tri])
-        normal = gap / np.maximum(np.linalg.norm(gap, axis=1), 1e-15)[:, None]
-        # Only the approach along x_s - c closes the distance (sliding along the
-        # triangle does not, and a vertex in contact slides a lot in a step).
-        m = np.maximum(-np.einsum("ij,ij->i", rel, normal), 0.0)
-        with np.errstate(divide="ignore"):
-            limit = np.where(m > 0.0, 0.9 * dist[near] / m, np.inf)
-        return float(min(1.0, limit.min()))
+        return self.penalty.step_limit(self._scratch, step, reach + self.penalty.thickness)
 
     def energy(self, x, loads=None):
         s, tri, w, k, gap, n = self.pairs(x)
