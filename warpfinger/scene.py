@@ -487,10 +487,12 @@ class SolverConfig:
     """Implicit solver (``kind = "implicit"``): ``bdf2`` (second order; its first step, and
     the first after the history breaks, is backward Euler) or ``backward-euler`` (first
     order, more numerical damping); ``warpfinger.fem.solvers.implicit``."""
-    implicit_dt: float = _key("implicit_dt_ms", scale=MM, rule=POSITIVE, default=5.0e-3)
+    implicit_dt: float = _key("implicit_dt_ms", scale=MM, rule=POSITIVE, default=2.5e-3)
     """Implicit solver: the time step h [s] it starts with and grows back to; it is halved
     where a Newton solve fails or an element would invert, and a frame's substeps never
-    cross the frame's end."""
+    cross the frame's end. Default 2.5 ms: within 1 % of the explicit tip path on the coarse
+    finger's 4, 10 and 19 kPa cases, where 5 ms is 3.8 % off at 19 kPa (BENCHMARKS.md, "The
+    paper study per solver")."""
     newton_tol: float = _key("newton_tol", rule=POSITIVE, default=1.0e-5)
     """Implicit solver: a step's Newton solve has converged when the largest nodal
     out-of-balance force of the incremental potential, over free components, is below this

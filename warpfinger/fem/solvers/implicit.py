@@ -171,7 +171,7 @@ class SolverImplicit(Solver):
         if self.integrator not in INTEGRATORS:
             raise WarpfingerError(f"[solver] integrator = {self.integrator!r}: must be one "
                                   f"of {', '.join(map(repr, INTEGRATORS))}")
-        self.dt_max = float(getattr(config, "implicit_dt", 5.0e-3))
+        self.dt_max = float(getattr(config, "implicit_dt", 2.5e-3))
         if not self.dt_max > 0.0:
             raise WarpfingerError(f"[solver] implicit_dt_ms = {self.dt_max * 1e3!r}: "
                                   "must be > 0")
