@@ -318,11 +318,11 @@ def test_coarse_finger_at_4kpa_follows_the_explicit_solver():
     peak = np.linalg.norm(a["tip_m"] - a["settled_tip_m"], axis=1).max()
     error = np.linalg.norm(b["tip_m"] - a["tip_m"], axis=1).max() / peak
     # Tip error = max over frames |tip - tip_ref| / peak |tip_ref - settled|. Measured
-    # 0.36 % with BDF2 at the default 5 ms step (1.0 % at 10 ms: the error grows about
-    # as h^1.5 here, BENCHMARKS.md); the required bound is 2 %.
+    # 0.36 % with BDF2 at 5 ms (1.0 % at 10 ms: the error grows about as h^1.5 here,
+    # BENCHMARKS.md), so at the default 2.5 ms below that; the required bound is 2 %.
     assert error <= 0.02, error
     s = out["stats"]["solver_settings"]
-    assert s["integrator"] == "bdf2" and s["implicit_steps"] == 100    # 0.5 s / 5 ms
+    assert s["integrator"] == "bdf2" and s["implicit_steps"] == 200    # 0.5 s / 2.5 ms
     assert s["newton_iterations"] >= s["implicit_steps"] >= 1
     assert 1 <= s["factorizations"] <= s["newton_iterations"]
 

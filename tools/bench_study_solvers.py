@@ -3,7 +3,8 @@
 Runs ``warpfinger reproduce --no-export --jobs 1`` once per configuration (solver, element
 order, grid spacing, elements through the walls) under ``/usr/bin/time -v``, one after
 another, and tabulates per case the wall time, steps, Newton iterations, factorisations,
-halvings and explicit substeps (``summary.json``), the whole command's wall time and peak
+halvings, explicit substeps and the final pass-through of a wall into the solid
+(``summary.json``), the whole command's wall time and peak
 resident memory, and each case's tip error against the explicit run of the same mesh and
 element (the temporal reference, when one is in the run):
 max over frames |tip - tip_ref| / max over frames |tip_ref - settled tip|.
@@ -127,6 +128,7 @@ def main(argv=None) -> int:
                          _int(s.get("newton_iterations")), _int(s.get("factorizations")),
                          _int(s.get("step_halvings")), _int(s.get("explicit_substeps")),
                          f"{case['dt_min_s'] * 1e3:.4g}", f"{case['peak_tip_displacement_mm']:.2f}",
+                         f"{case.get('contact', {}).get('final_pass_through_mm', 0.0):.3f}",
                          err])
             case_wall += case["wall_s"]
         w = whole[cfg["label"]]
@@ -147,7 +149,7 @@ def main(argv=None) -> int:
     table2 = _table(
         ["configuration", "case", "wall [s]", "steps", "Newton iterations",
          "factorisations", "halvings", "explicit substeps", "min step [ms]",
-         "peak tip [mm]", "tip error"], rows)
+         "peak tip [mm]", "final pass-through [mm]", "tip error"], rows)
     validation_md.write_section(args.section, head + "\n\n" + table1 + "\n\n" + table2 + "\n",
                                 args.file)
     print(table1 + "\n\n" + table2)

@@ -34,8 +34,9 @@ Step control. ``[solver] implicit_dt_ms`` is the step the solver starts with and
 to; the stepping loop (``stepping.py``) divides each output frame into equal substeps no
 longer than :meth:`SolverImplicit.stable_dt`, the current step, so a substep never crosses a
 frame's end. A step whose Newton solve fails (no descent direction, the line search
-exhausted, an element that would invert, or no convergence within
-``newton_max_iterations``) is retried as two half steps (recursively), and the current
+exhausted, an element that would invert, no convergence within
+``newton_max_iterations``, or a surface vertex that would end deeper inside the solid than
+before the step: ``ContactPenalty.penetration``) is retried as two half steps (recursively), and the current
 step becomes the half; after ``grow_after`` steps without a failure it doubles, up to
 ``implicit_dt``. A failed step no longer than ``explicit_fallback`` (64) explicit stable
 steps is taken by the explicit solver's substeps instead (contact kinks, where no step
@@ -182,7 +183,9 @@ class SolverImplicit(Solver):
         """The explicit solver on the same model: its forces, energies and relaxation."""
         self.forces = self.relaxer.forces
         self.cfl_safety = self.relaxer.cfl_safety
-        self.static = SolverStatic(model, config, contact=term_named(self.terms, "contact"))
+        self._contact = term_named(self.terms, "contact")
+        self._probe, self._through = None, 0.0
+        self.static = SolverStatic(model, config, contact=self._contact)
         """Newton's machinery: terms (with :attr:`inertia` added), tangent, descent, line
         search, contact step limit, inversion check."""
         self.inertia = Inertia(model.element, self.static.mass)
@@ -265,6 +268,7 @@ class SolverImplicit(Solver):
         x = state.positions()
         if self._written is None or not np.array_equal(x, self._written):
             self._x, self._v, self._prev = x, state.velocities(), None
+            self._through = self._pass_through(x)
 
     def _advance(self, h: float, loads, target, alpha: float, depth: int, control) -> None:
         failure = self._attempt(h, loads, target, alpha)
@@ -307,8 +311,19 @@ class SolverImplicit(Solver):
             self.relaxer.step(a, b, control, h / n, damping=alpha)
             a, b = b, a
         self._x, self._v, self._prev = a.positions(), a.velocities(), None
+        self._through = self._pass_through(self._x)
         self._count(explicit_substeps=n)
         return True
+
+    def _pass_through(self, x: np.ndarray) -> float:
+        """Deepest pass-through [m] of a surface vertex into the solid at ``x``
+        (``ContactPenalty.penetration``), 0 without contact."""
+        if self._contact is None:
+            return 0.0
+        if self._probe is None:
+            self._probe = self.model.state()
+        self._probe.set_positions(x)
+        return self._contact.penetration(self._probe)
 
     def _attempt(self, h: float, loads, target, alpha: float) -> str | None:
         """One step of ``h`` [s] from the history; None on success (history advanced),
@@ -339,6 +354,13 @@ class SolverImplicit(Solver):
         y, failure = self._newton(start, *loads, x)
         if y is None:
             return failure
+        through = self._pass_through(y)
+        if through > self._through + 1.0e-9:
+            # Newton's step limit is linearised along each pair's normal, so a large
+            # step can still carry a vertex past a triangle it slides by: the step is
+            # refused, and halving (at last the explicit substeps) crosses the interval.
+            return f"a surface vertex would pass {through * 1e3:.3g} mm into the solid"
+        self._through = through
         v_new = (y - x_hat) / c
         v_new[fixed] = 0.0
         self._prev = (x, v, h)
