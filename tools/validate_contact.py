@@ -372,6 +372,9 @@ def main(argv=None) -> int:
     ap.add_argument("--no-md", action="store_true",
                     help="do not write VALIDATION.md (a partial run to --load later)")
     args = ap.parse_args(argv)
+    from warpfinger.warp_runtime import init_warp
+
+    init_warp()
     machine = f"{platform.processor() or platform.machine()}, {platform.system()}, one core"
     shown, skip = [], False
     for a in (sys.argv[1:] if argv is None else argv):
