@@ -28,7 +28,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-
 import validation_md
 
 SECTION = "The paper study per solver (tools/bench_study_solvers.py)"
@@ -70,7 +69,7 @@ def run_config(cfg: dict, out: Path) -> dict:
             cmd += ["--set", f"solver.implicit_dt_ms={cfg['dt_ms']}"]
         print(" ".join(cmd[2:]), flush=True)
         with open(log, "w") as f:
-            rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+            rc = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False).returncode
         if rc != 0:
             raise SystemExit(f"{cfg['label']}: reproduce exited {rc}; see {log}")
     text = log.read_text()
