@@ -49,8 +49,8 @@ limit. Gershgorin on M^-1 K bounds the highest contact frequency by
 
 Broad phase
 -----------
-``nearest_face`` walks the BVH of a ``wp.Mesh`` over the current surface (for the energy,
-the time-step bound and diagnostics). The force pass, which runs every step, reads Verlet
+The energy, the time-step bound, the step limit and the pass-through diagnostics query the
+BVH of a ``wp.Mesh`` over the current surface (``wp.mesh_query_aabb``). The force pass, which runs every step, reads Verlet
 lists instead: ``build_candidates_kernel`` stores, per vertex, the admissible triangles
 within thickness + skin, and they stay exact until some surface vertex has moved skin / 2
 (``gather_points_kernel`` tracks the largest motion). With nothing near, a step's contact
@@ -292,13 +292,12 @@ def contact_force_kernel(
     x = points[s]
     for c in range(count[s]):
         t = candidates[s, c]
-        i = tris[t, 0]
-        j = tris[t, 1]
-        k = tris[t, 2]
-        w = triangle_closest_weights(x, points[i], points[j], points[k])
-        cp = weighted_point(w, points[i], points[j], points[k])
-        d = wp.length(x - cp)
+        w, d = pair_closest(x, points, tris, t)
         if d < thickness:
+            i = tris[t, 0]
+            j = tris[t, 1]
+            k = tris[t, 2]
+            cp = weighted_point(w, points[i], points[j], points[k])
             n = contact_normal(x, cp, d, points[i], points[j], points[k])
             fs = (stiffness[s] * (thickness - d)) * n
             wp.atomic_add(f, nodes[s], fs)
@@ -326,27 +325,6 @@ def contact_pair_kernel(
     t, w, d = nearest_candidate(s, thickness, points, tris, candidates, count)
     face[s] = t
     weights[s] = w
-
-
-@wp.kernel
-def clearance_kernel(
-    mesh: wp.uint64,
-    points: wp.array(dtype=wp.vec3),
-    rest: wp.array(dtype=wp.vec3),
-    tris: wp.array2d(dtype=wp.int32),
-    radius: float,
-    exclusion: float,
-    face: wp.array(dtype=wp.int32),
-    weights: wp.array(dtype=wp.vec3),
-    distance: wp.array(dtype=float),
-):
-    """Nearest admissible triangle of each surface vertex within ``radius`` [m] (BVH):
-    face (-1 if none), closest-point weights and distance [m]."""
-    s = wp.tid()
-    t, w, d, d0 = nearest_face(mesh, s, radius, points, rest, tris, exclusion)
-    face[s] = t
-    weights[s] = w
-    distance[s] = d
 
 
 @wp.func

@@ -220,23 +220,6 @@ class ContactPenalty:
         return (self.surface_nodes[active].astype(np.int64), tri.astype(np.int64),
                 weights.numpy()[active].astype(np.float64), k)
 
-    def clearance(self, state, radius: float):
-        """Nearest admissible triangle of every surface vertex within ``radius`` [m].
-
-        Returns:
-            (face (S,), weights (S, 3), distance (S,)): surface triangle index (-1 where
-            none is that close), closest-point weights and distance [m] (inf where none).
-        """
-        self.update(state)
-        face, w = self._buffer("clear_face", wp.int32), self._buffer("clear_w", wp.vec3)
-        d = self._buffer("clear_d", float)
-        wp.launch(kc.clearance_kernel, dim=self.vertex_count,
-                  inputs=[self.mesh.id, self._points, self._rest, self._tris, float(radius),
-                          self.exclusion], outputs=[face, w, d], device=self.model.device)
-        face = face.numpy()
-        dist = np.where(face >= 0, d.numpy().astype(np.float64), np.inf)
-        return face, w.numpy().astype(np.float64), dist
-
     def step_limit(self, state, moves: np.ndarray, radius: float) -> float:
         """Largest alpha <= 1 such that moving the surface by alpha * ``moves`` (model
         nodes, (N, 3) [m]) from ``state`` closes no vertex-triangle pair within ``radius``

@@ -89,6 +89,7 @@ class Contact(EnergyTerm):
         # pair (the energy sums over them all, so it is C1: a minimum over the candidates,
         # one triangle per vertex, has a kink wherever two triangles are equally near, as
         # in the dent a pressed vertex makes; Newton's line search stalled there).
+        w = np.zeros((0, 3))
         if len(s):
             if self._surface_index is None:
                 self._surface_index = np.full(self.node_count, -1, dtype=np.int64)
@@ -101,8 +102,7 @@ class Contact(EnergyTerm):
             cw = closest_weights(x[s[pair]], x[ctri[:, 0]], x[ctri[:, 1]], x[ctri[:, 2]])
             cd = np.linalg.norm(x[s[pair]] - np.einsum("pi,pij->pj", cw, x[ctri]), axis=1)
             near = cd < c.thickness
-            s, tri, k = s[pair[near]], ctri[near], k[pair[near]]
-        w = closest_weights(x[s], x[tri[:, 0]], x[tri[:, 1]], x[tri[:, 2]])
+            s, tri, k, w = s[pair[near]], ctri[near], k[pair[near]], cw[near]
         diff = x[s] - np.einsum("pi,pij->pj", w, x[tri])
         d = np.linalg.norm(diff, axis=1)
         n = diff / np.where(d > 1e-15, d, 1.0)[:, None]
